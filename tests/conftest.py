@@ -1,0 +1,25 @@
+"""Shared test helpers: the real test data in ../shared/data, skipped with a message when absent."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+EXAMPLE_EPISODE = "vitra_example/Ego4D_03cc49c3-a7d1-445b-9a2a-545c4fae6843_ep_example.npy"
+EXAMPLE_VIDEO = "vitra_example/03cc49c3-a7d1-445b-9a2a-545c4fae6843.mp4"
+
+
+def shared_file(relpath: str) -> Path:
+    """Path of ``../shared/data/<relpath>``; skips the test with a message when it is absent."""
+    path = SHARED_DATA / relpath
+    if not path.exists():
+        pytest.skip(f"test data {path} is absent (it lives in ../shared/data, never in the repo)")
+    return path
+
+
+@pytest.fixture
+def example_episode_path() -> Path:
+    """The official VITRA example annotation (25 frames, right hand)."""
+    return shared_file(EXAMPLE_EPISODE)
