@@ -1,0 +1,205 @@
+"""Robot hands mapped onto the human action/state layout.
+
+An embodiment describes one robot hand: per hand ``6 + n`` dims (end-effector translation 3,
+rotation as ``'xyz'`` Euler 3, ``n`` joints), and for each robot joint the human dimension it drives
+(within the 51-d human hand block) with a sign. The end effector maps onto the human wrist (dims
+0:6). Masks are whole-hand: every human dim of an active hand is supervised, so unmapped finger
+dims are trained towards 0 (normalised), as the official ``transfer_xhand_to_human``.
+
+XHand (12 joints) is built in (`XHAND`, official spec §4.2). Other hands are described by a small
+JSON or YAML file::
+
+    name: myhand
+    joints:                       # robot joint index within a hand block (6..) -> human dim, sign
+      - {robot: 6, human: thumb1.z, sign: 1}
+      - {robot: 7, human: 43, sign: -1}
+
+``human`` is an index 0..50 or ``<joint>.<axis>`` with joint in ``index1 .. thumb3`` (MANO order)
+and axis in ``x, y, z``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from handvla.actions.layout import HAND_DIM, UNIFIED_ACTION_DIM, UNIFIED_STATE_DIM
+
+MANO_FINGER_JOINTS = (
+    "index1", "index2", "index3", "middle1", "middle2", "middle3", "pinky1", "pinky2", "pinky3",
+    "ring1", "ring2", "ring3", "thumb1", "thumb2", "thumb3",
+)  # fmt: skip
+WRIST_DIMS = 6
+
+
+class EmbodimentError(ValueError):
+    """An embodiment description is malformed."""
+
+
+def human_dim_index(name: str | int) -> int:
+    """Index within the 51-d human hand block of ``name`` (an int, or ``"<joint>.<axis>"``)."""
+    if isinstance(name, int) and not isinstance(name, bool):
+        if not 0 <= name < HAND_DIM:
+            raise EmbodimentError(f"human dim {name} is outside 0..{HAND_DIM - 1}")
+        return name
+    if isinstance(name, str) and "." in name:
+        joint, axis = name.rsplit(".", 1)
+        if joint in MANO_FINGER_JOINTS and axis in ("x", "y", "z"):
+            return WRIST_DIMS + 3 * MANO_FINGER_JOINTS.index(joint) + "xyz".index(axis)
+    raise EmbodimentError(f"unknown human dim {name!r} (use 0..50 or e.g. 'thumb1.z')")
+
+
+@dataclass(frozen=True)
+class JointMapping:
+    """Robot joint ``robot`` (index within a hand block, >= 6) drives human dim ``human`` × ``sign``."""
+
+    robot: int
+    human: int
+    sign: float
+
+
+@dataclass(frozen=True)
+class Embodiment:
+    """A robot hand: ``hand_dim`` dims per hand and its joint mapping onto the human hand."""
+
+    name: str
+    hand_dim: int
+    joints: tuple[JointMapping, ...]
+
+    def __post_init__(self) -> None:
+        if self.hand_dim <= WRIST_DIMS:
+            raise EmbodimentError(f"{self.name}: hand_dim must exceed {WRIST_DIMS}, got {self.hand_dim}")
+        robots = [j.robot for j in self.joints]
+        humans = [j.human for j in self.joints]
+        for j in self.joints:
+            if not WRIST_DIMS <= j.robot < self.hand_dim:
+                raise EmbodimentError(
+                    f"{self.name}: robot joint {j.robot} outside {WRIST_DIMS}..{self.hand_dim - 1}"
+                )
+            if j.human < WRIST_DIMS or j.human >= HAND_DIM:
+                raise EmbodimentError(
+                    f"{self.name}: robot joint {j.robot} maps to human dim {j.human}, not a finger dim"
+                )
+            if j.sign not in (1.0, -1.0):
+                raise EmbodimentError(
+                    f"{self.name}: sign of robot joint {j.robot} must be 1 or -1, got {j.sign}"
+                )
+        for label, values in (("robot joint", robots), ("human dim", humans)):
+            dupes = sorted({v for v in values if values.count(v) > 1})
+            if dupes:
+                raise EmbodimentError(f"{self.name}: {label} mapped more than once: {dupes}")
+
+    @property
+    def dim(self) -> int:
+        """Both hands: ``2 * hand_dim``."""
+        return 2 * self.hand_dim
+
+    def _copy_to_human(self, src: np.ndarray, out: np.ndarray, src_base: int, dst_base: int) -> None:
+        out[..., dst_base : dst_base + WRIST_DIMS] = src[..., src_base : src_base + WRIST_DIMS]
+        for j in self.joints:
+            out[..., dst_base + j.human] = j.sign * src[..., src_base + j.robot]
+
+    def to_human(
+        self, values: np.ndarray, hand_mask: np.ndarray, width: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Robot vectors ``(..., 2 * hand_dim)`` + hand masks ``(..., 2)`` -> human-layout vectors
+        ``(..., width)`` (192 for actions, 212 for states) and whole-hand masks ``(..., width)``."""
+        values = np.asarray(values, dtype=np.float64)
+        if values.shape[-1] != self.dim:
+            raise ValueError(f"{self.name}: expected {self.dim} dims, got {values.shape[-1]}")
+        hand_mask = np.asarray(hand_mask, dtype=bool)
+        out = np.zeros((*values.shape[:-1], width))
+        mask = np.zeros(out.shape, dtype=bool)
+        for i in range(2):
+            self._copy_to_human(values, out, i * self.hand_dim, i * HAND_DIM)
+            mask[..., i * HAND_DIM : (i + 1) * HAND_DIM] = hand_mask[..., i : i + 1]
+        return out * mask, mask
+
+    def actions_to_human(self, actions: np.ndarray, hand_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(T, 2 * hand_dim)`` robot actions -> ``(T, 192)`` human-layout actions and masks."""
+        return self.to_human(actions, hand_mask, UNIFIED_ACTION_DIM)
+
+    def state_to_human(self, state: np.ndarray, hand_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(2 * hand_dim,)`` robot state -> ``(212,)`` human-layout state and mask."""
+        return self.to_human(state, hand_mask, UNIFIED_STATE_DIM)
+
+    def from_human(self, values: np.ndarray) -> np.ndarray:
+        """Human-layout vectors ``(..., >= 102)`` -> robot vectors ``(..., 2 * hand_dim)`` (unmapped
+        robot joints are 0)."""
+        values = np.asarray(values, dtype=np.float64)
+        out = np.zeros((*values.shape[:-1], self.dim))
+        for i in range(2):
+            src, dst = i * HAND_DIM, i * self.hand_dim
+            out[..., dst : dst + WRIST_DIMS] = values[..., src : src + WRIST_DIMS]
+            for j in self.joints:
+                out[..., dst + j.robot] = j.sign * values[..., src + j.human]
+        return out
+
+
+XHAND = Embodiment(
+    name="xhand",
+    hand_dim=18,
+    joints=tuple(
+        JointMapping(robot, human, sign)
+        for robot, human, sign in (
+            (6, 44, 1.0), (7, 43, -1.0), (8, 46, -1.0), (9, 7, 1.0), (10, 8, 1.0), (11, 14, 1.0),
+            (12, 17, 1.0), (13, 23, 1.0), (14, 35, 1.0), (15, 41, 1.0), (16, 26, 1.0), (17, 32, 1.0),
+        )
+    ),
+)  # fmt: skip
+
+BUILTIN = {"xhand": XHAND}
+
+
+def _parse(raw: object, source: str) -> Embodiment:
+    if not isinstance(raw, dict):
+        raise EmbodimentError(f"{source}: expected a mapping with 'name' and 'joints'")
+    unknown = set(raw) - {"name", "hand_dim", "joints"}
+    if unknown:
+        raise EmbodimentError(f"{source}: unknown keys {sorted(unknown)}")
+    if not isinstance(raw.get("name"), str) or not isinstance(raw.get("joints"), list) or not raw["joints"]:
+        raise EmbodimentError(f"{source}: 'name' (a string) and 'joints' (a non-empty list) are required")
+    joints = []
+    for k, entry in enumerate(raw["joints"]):
+        if (
+            not isinstance(entry, dict)
+            or set(entry) - {"robot", "human", "sign"}
+            or not {"robot", "human"} <= set(entry)
+        ):
+            raise EmbodimentError(f"{source}: joints[{k}] must be {{robot: int, human: dim, sign: 1|-1}}")
+        robot = entry["robot"]
+        if not isinstance(robot, int) or isinstance(robot, bool):
+            raise EmbodimentError(f"{source}: joints[{k}].robot must be an integer")
+        try:
+            human = human_dim_index(entry["human"])
+        except EmbodimentError as exc:
+            raise EmbodimentError(f"{source}: joints[{k}]: {exc}") from None
+        joints.append(JointMapping(robot, human, float(entry.get("sign", 1))))
+    hand_dim = raw.get("hand_dim", max(j.robot for j in joints) + 1)
+    try:
+        return Embodiment(name=raw["name"], hand_dim=int(hand_dim), joints=tuple(joints))
+    except EmbodimentError as exc:
+        raise EmbodimentError(f"{source}: {exc}") from None
+
+
+def load_embodiment(name_or_path: str | Path) -> Embodiment:
+    """A built-in embodiment by name (``"xhand"``) or one described by a JSON / YAML file."""
+    if str(name_or_path) in BUILTIN:
+        return BUILTIN[str(name_or_path)]
+    path = Path(name_or_path)
+    if not path.is_file():
+        raise EmbodimentError(f"{path}: no such embodiment file (built-in: {', '.join(BUILTIN)})")
+    text = path.read_text()
+    try:
+        if path.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            raw = yaml.safe_load(text)
+        else:
+            raw = json.loads(text)
+    except Exception as exc:
+        raise EmbodimentError(f"{path}: cannot parse: {exc}") from None
+    return _parse(raw, str(path))

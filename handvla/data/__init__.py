@@ -1,0 +1,1 @@
+"""Training samples from episodes: human and robot samples, augmentation, datasets, collation."""

@@ -1,0 +1,94 @@
+"""One human training sample from an episode and an observation frame (official spec §3.4)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from handvla.actions.human import human_labels
+from handvla.actions.instruction import main_hand_caption, make_instruction, sub_hand_caption
+from handvla.actions.layout import SIDES
+from handvla.episodes import Episode
+from handvla.geometry import fov_from_intrinsics, resize_intrinsics
+
+
+@dataclass
+class HumanSample:
+    """A sample before normalisation and padding.
+
+    ``action_list`` ``(16, 102)``, ``action_mask`` ``(16, 2)`` bool, ``current_state`` ``(122,)``,
+    ``current_state_mask`` ``(2,)`` bool (left, right), ``fov`` ``(2,)`` float32 radians
+    (horizontal, vertical), ``intrinsics`` ``(3, 3)`` px of the observation image, ``image``
+    ``(H, W, 3)`` uint8 or None when frames are not loaded.
+    """
+
+    instruction: str
+    action_list: np.ndarray
+    action_mask: np.ndarray
+    current_state: np.ndarray
+    current_state_mask: np.ndarray
+    fov: np.ndarray
+    intrinsics: np.ndarray
+    image: np.ndarray | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """The labels as JSON-ready lists (no image)."""
+        return {
+            "instruction": self.instruction,
+            "action_list": self.action_list.tolist(),
+            "action_mask": self.action_mask.tolist(),
+            "current_state": self.current_state.tolist(),
+            "current_state_mask": self.current_state_mask.tolist(),
+            "fov": self.fov.astype(float).tolist(),
+        }
+
+
+def human_sample(
+    episode: Episode,
+    frame: int,
+    rng: np.random.Generator,
+    image_size: tuple[int, int] | None = None,
+    image: np.ndarray | None = None,
+) -> HumanSample:
+    """The sample of observation ``frame`` of ``episode``, without augmentation.
+
+    ``image_size`` ``(height, width)`` is the decoded frame size (taken from ``image`` when given;
+    defaults to the annotation's ``2cy x 2cx``); the intrinsics are rescaled to it. The random
+    choices (rephrasing, which caption of the other hand) are drawn from ``rng``.
+    """
+    T = episode.num_frames
+    if not 0 <= frame < T:
+        raise ValueError(f"frame {frame} is outside the episode (0..{T - 1})")
+    main = episode.anno_type
+    sub = "left" if main == "right" else "right"
+    captions = {main: main_hand_caption(episode.text[main], episode.text_rephrase[main], rng)}
+    captions[sub], sub_range = sub_hand_caption(
+        episode.text.get(sub, []), episode.text_rephrase.get(sub, []), frame, rng
+    )
+    ranges = {main: (0, T - 1), sub: (0, T - 1) if sub_range is None else (sub_range[0], sub_range[1] - 1)}
+    hands = {
+        side: {
+            "transl_worldspace": episode.hand(side).transl_worldspace,
+            "global_orient_worldspace": episode.hand(side).global_orient_worldspace,
+            "hand_pose": episode.hand(side).hand_pose,
+            "kept_frames": episode.hand(side).kept_frames,
+            "beta": episode.hand(side).beta,
+        }
+        for side in SIDES
+    }
+    labels = human_labels(frame, episode.extrinsics, hands, ranges)
+    if image is not None:
+        image_size = image.shape[:2]
+    K = episode.intrinsics if image_size is None else resize_intrinsics(episode.intrinsics, image_size)
+    return HumanSample(
+        instruction=make_instruction(captions["left"], captions["right"]),
+        action_list=labels.actions,
+        action_mask=labels.action_mask,
+        current_state=labels.state,
+        current_state_mask=labels.state_mask,
+        fov=fov_from_intrinsics(K).astype(np.float32),
+        intrinsics=K,
+        image=image,
+    )
