@@ -10,7 +10,7 @@ import numpy as np
 from handvla.actions.human import human_labels
 from handvla.actions.instruction import main_hand_caption, make_instruction, sub_hand_caption
 from handvla.actions.layout import SIDES
-from handvla.episodes import Episode
+from handvla.episodes.records import Episode
 from handvla.geometry import fov_from_intrinsics, resize_intrinsics
 
 

@@ -1,0 +1,234 @@
+"""Trajectory-aware virtual cameras (official spec §3.7, steps 1-7).
+
+A virtual pinhole camera is sampled for each training sample: a target FoV and aspect, an optical
+axis turned towards a point of the source image, an in-plane roll, and a horizontal flip, such that
+the main hand's future palm trajectory stays in view. The image is re-rendered through it
+(`warp_image`) and the labels follow (`handvla.data.label_transform`).
+
+All geometry works in *normalised* image coordinates: the source image spans ``[0, 1]²`` (pixel
+coordinates divided by the image width and height); target intrinsics have their principal point at
+``(0.5, 0.5)``. Cameras follow OpenCV (x right, y down, z forward); a camera-frame point ``x`` of the
+source camera is ``R_final @ x`` in the virtual camera.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from handvla.geometry import axis_angle_to_matrix, project
+
+PALM_JOINTS = (0, 2, 5, 9, 13, 17)  # OpenPose order: wrist, thumb MCP, index/middle/ring/pinky MCP
+MIRROR_X = np.diag([-1.0, 1.0, 1.0])
+
+
+@dataclass(frozen=True)
+class VirtualCameraConfig:
+    """The official augmentation parameters (spec §3.7)."""
+
+    target_height: int = 224
+    aspect_range: tuple[float, float] = (1.0, 2.0)  # target W / H, sampled log-uniformly
+    fov_range_deg: tuple[float, float] = (45.0, 150.0)  # absolute bounds of the target horizontal FoV
+    fov_range_relative: tuple[float, float] = (0.05, 1.0)  # bounds relative to the source FoV
+    margin_ratio: float = 0.05  # the trajectory box is enlarged by this much per side
+    inplane_max_deg: float = 30.0
+    min_overlap: float = 0.95  # fraction of the trajectory box that must stay in view under roll
+    flip_prob: float = 0.5
+
+
+@dataclass(frozen=True)
+class VirtualCamera:
+    """``K`` ``(3, 3)`` pixels of the target image of ``size = (height, width)``; ``R_final`` maps
+    source camera coordinates to virtual ones; ``flipped`` when the view is mirrored."""
+
+    K: np.ndarray
+    R_final: np.ndarray
+    flipped: bool
+    size: tuple[int, int]
+
+
+def palm_trajectory(joints_world: np.ndarray, extrinsic_w2c: np.ndarray) -> np.ndarray:
+    """Palm centres ``(N, 3)`` in the camera ``extrinsic_w2c`` ``(4, 4)`` of joints ``(N, 21, 3)``."""
+    palm = np.asarray(joints_world, dtype=np.float64)[:, PALM_JOINTS].mean(axis=1)
+    return palm @ extrinsic_w2c[:3, :3].T + extrinsic_w2c[:3, 3]
+
+
+def normalized_intrinsics(K: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """``K`` of an image of ``(height, width)`` pixels, in coordinates where the image is ``[0, 1]²``."""
+    height, width = image_size
+    return np.diag([1.0 / width, 1.0 / height, 1.0]) @ np.asarray(K, dtype=np.float64)
+
+
+def trajectory_box(points_cam: np.ndarray, K_n: np.ndarray) -> np.ndarray:
+    """Box ``(u0, v0, u1, v1)`` of the projected trajectory, clipped to ``[0, 1]²`` (z clipped at 0.05 m)."""
+    uv = np.clip(project(points_cam, K_n, min_depth=0.05), 0.0, 1.0)
+    return np.concatenate([uv.min(axis=0), uv.max(axis=0)])
+
+
+def _enlarge(box: np.ndarray, margin: float) -> np.ndarray:
+    centre, half = (box[:2] + box[2:]) / 2, (box[2:] - box[:2]) / 2 * (1.0 + 2.0 * margin)
+    return np.clip(np.concatenate([centre - half, centre + half]), 0.0, 1.0)
+
+
+def _angles(coords: np.ndarray, focal: float, centre: float) -> np.ndarray:
+    return np.arctan((np.asarray(coords) - centre) / focal)
+
+
+def _h_from_v(fov_v: float, aspect: float) -> float:
+    """Horizontal FoV of an image of ``aspect`` (W / H) whose vertical FoV is ``fov_v``."""
+    return 2.0 * np.arctan(aspect * np.tan(fov_v / 2.0))
+
+
+def _rotation_to_axis(direction: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking ``direction`` onto +z."""
+    d = direction / np.linalg.norm(direction)
+    axis = np.cross(d, [0.0, 0.0, 1.0])
+    s = np.linalg.norm(axis)
+    if s < 1e-12:
+        return np.eye(3)
+    return axis_angle_to_matrix(axis / s * np.arctan2(s, d[2]))
+
+
+def _target_normalized_K(fov_x: float, aspect: float) -> np.ndarray:
+    fx = 1.0 / (2.0 * np.tan(fov_x / 2.0))
+    fy = 1.0 / (2.0 * np.tan(np.arctan(np.tan(fov_x / 2.0) / aspect)))
+    return np.array([[fx, 0.0, 0.5], [0.0, fy, 0.5], [0.0, 0.0, 1.0]])
+
+
+def _to_source(points_target: np.ndarray, K_t: np.ndarray, R: np.ndarray, K_s: np.ndarray) -> np.ndarray:
+    rays = np.concatenate([points_target, np.ones((len(points_target), 1))], axis=1) @ np.linalg.inv(K_t).T
+    return project(rays @ R, K_s)  # R.T @ ray for each ray
+
+
+def _to_target(points_source: np.ndarray, K_s: np.ndarray, R: np.ndarray, K_t: np.ndarray) -> np.ndarray:
+    rays = np.concatenate([points_source, np.ones((len(points_source), 1))], axis=1) @ np.linalg.inv(K_s).T
+    return project(rays @ R.T, K_t, min_depth=1e-6)
+
+
+_CORNERS = np.array(
+    [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [0.5, 0.0], [0.5, 1.0], [0.0, 0.5], [1.0, 0.5]]
+)
+
+
+def _view_inside(K_t: np.ndarray, R: np.ndarray, K_s: np.ndarray) -> bool:
+    src = _to_source(_CORNERS, K_t, R, K_s)
+    return bool(np.all((src >= -1e-9) & (src <= 1.0 + 1e-9)))
+
+
+def _box_overlap(box: np.ndarray, K_s: np.ndarray, R: np.ndarray, K_t: np.ndarray) -> float:
+    corners = np.array([[box[0], box[1]], [box[2], box[1]], [box[0], box[3]], [box[2], box[3]]])
+    uv = _to_target(corners, K_s, R, K_t)
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    area = np.prod(np.maximum(hi - lo, 1e-12))
+    inside = np.prod(np.maximum(np.minimum(hi, 1.0) - np.maximum(lo, 0.0), 0.0))
+    return float(inside / area)
+
+
+def _largest(ok, limit: float, iterations: int = 20) -> float:
+    """Largest x in ``[0, limit]`` with ``ok(x)``, assuming ``ok`` holds on ``[0, x*]`` (bisection)."""
+    if ok(limit):
+        return limit
+    lo, hi = 0.0, limit
+    for _ in range(iterations):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return lo
+
+
+def sample_virtual_camera(
+    K_src: np.ndarray,
+    image_size: tuple[int, int],
+    trajectory_cam: np.ndarray,
+    rng: np.random.Generator,
+    config: VirtualCameraConfig = VirtualCameraConfig(),
+) -> VirtualCamera:
+    """Sample a virtual camera for a source image of ``(height, width)`` with intrinsics ``K_src``
+    (pixels) that keeps ``trajectory_cam`` ``(N, 3)`` (source camera frame, metres) in view."""
+    K_s = normalized_intrinsics(K_src, image_size)
+    fx, fy, cx, cy = K_s[0, 0], K_s[1, 1], K_s[0, 2], K_s[1, 2]
+    src_h = _angles([0.0, 1.0], fx, cx)
+    src_v = _angles([0.0, 1.0], fy, cy)
+    fov_sx, fov_sy = src_h[1] - src_h[0], src_v[1] - src_v[0]
+
+    aspect = float(np.exp(rng.uniform(np.log(config.aspect_range[0]), np.log(config.aspect_range[1]))))
+    lo_deg, hi_deg = np.deg2rad(config.fov_range_deg)
+    rel_lo, rel_hi = config.fov_range_relative
+    lower = max(lo_deg, min(rel_lo * fov_sx, _h_from_v(rel_lo * fov_sy, aspect)))
+    upper = min(hi_deg, rel_hi * fov_sx, _h_from_v(rel_hi * fov_sy, aspect))
+
+    box = _enlarge(trajectory_box(trajectory_cam, K_s), config.margin_ratio)
+    box_h = _angles(box[[0, 2]], fx, cx)
+    box_v = _angles(box[[1, 3]], fy, cy)
+    needed = max(box_h[1] - box_h[0], _h_from_v(box_v[1] - box_v[0], aspect))
+    lower = max(lower, needed)
+    fov_x = float(rng.uniform(min(lower, upper), upper))
+    fov_y = 2.0 * np.arctan(np.tan(fov_x / 2.0) / aspect)
+
+    def centre_angle(src: np.ndarray, box_ang: np.ndarray, fov: float) -> float:
+        lo, hi = src[0] + fov / 2, src[1] - fov / 2  # keeps the view inside the source
+        t_lo, t_hi = box_ang[1] - fov / 2, box_ang[0] + fov / 2  # keeps the box inside the view
+        if lo > hi:
+            return float((src[0] + src[1]) / 2)
+        if t_lo > t_hi:  # the box does not fit: centre on it
+            return float(np.clip((box_ang[0] + box_ang[1]) / 2, lo, hi))
+        a, b = max(lo, t_lo), min(hi, t_hi)
+        if a > b:  # incompatible: the bound nearest to the trajectory
+            return float(hi if t_lo > hi else lo)
+        return float(rng.uniform(a, b))
+
+    theta = centre_angle(src_h, box_h, fov_x)
+    psi = centre_angle(src_v, box_v, fov_y)
+    centre = np.array([cx + fx * np.tan(theta), cy + fy * np.tan(psi)])
+    R_trans = _rotation_to_axis(np.linalg.inv(K_s) @ np.array([centre[0], centre[1], 1.0]))
+
+    def fits(s: float) -> bool:
+        return _view_inside(_target_normalized_K(2 * np.arctan(s * np.tan(fov_x / 2)), aspect), R_trans, K_s)
+
+    scale = _largest(fits, 1.0)
+    fov_x = 2.0 * np.arctan(max(scale, 1e-3) * np.tan(fov_x / 2.0))
+    K_t = _target_normalized_K(fov_x, aspect)
+
+    plain_box = trajectory_box(trajectory_cam, K_s)
+
+    def roll_ok(angle: float) -> bool:
+        R = axis_angle_to_matrix(np.array([0.0, 0.0, angle])) @ R_trans
+        return _view_inside(K_t, R, K_s) and _box_overlap(plain_box, K_s, R, K_t) >= config.min_overlap
+
+    limit = np.deg2rad(config.inplane_max_deg)
+    if roll_ok(0.0):
+        roll = float(rng.uniform(-_largest(lambda a: roll_ok(-a), limit), _largest(roll_ok, limit)))
+    else:
+        roll = 0.0
+    R = axis_angle_to_matrix(np.array([0.0, 0.0, roll])) @ R_trans
+
+    flipped = bool(rng.uniform() < config.flip_prob)
+    if flipped:
+        R = MIRROR_X @ R
+        K_t = K_t.copy()
+        K_t[0, 2] = 1.0 - K_t[0, 2]
+    height = config.target_height
+    width = int(height * aspect)
+    K_pixels = np.diag([float(width), float(height), 1.0]) @ K_t
+    return VirtualCamera(K=K_pixels, R_final=R, flipped=flipped, size=(height, width))
+
+
+def warp_image(image: np.ndarray, K_src: np.ndarray, camera: VirtualCamera) -> np.ndarray:
+    """Render ``image`` ``(H, W, 3)`` uint8 (intrinsics ``K_src`` pixels) through ``camera``
+    -> ``camera.size + (3,)`` uint8, Lanczos-resampled (after a Lanczos pre-resize when the virtual
+    camera is much coarser than the source)."""
+    K_s = np.asarray(K_src, dtype=np.float64)
+    pre = min(camera.K[0, 0] / K_s[0, 0], camera.K[1, 1] / K_s[1, 1])
+    if pre < 0.5:
+        h, w = image.shape[:2]
+        new_w, new_h = max(1, round(w * pre * 1.5)), max(1, round(h * pre * 1.5))
+        K_s = np.diag([new_w / w, new_h / h, 1.0]) @ K_s
+        image = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_LANCZOS4)
+    height, width = camera.size
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    pix = np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(camera.K).T
+    src = (pix @ camera.R_final) @ K_s.T
+    map_x = (src[..., 0] / src[..., 2] - 0.5).astype(np.float32)
+    map_y = (src[..., 1] / src[..., 2] - 0.5).astype(np.float32)
+    return cv2.remap(image, map_x, map_y, interpolation=cv2.INTER_LANCZOS4, borderMode=cv2.BORDER_CONSTANT)
