@@ -1,8 +1,144 @@
 """The `handvla` command line: thin layers over library functions."""
 
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Annotated
+
 import typer
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
+
+# --- episodes -------------------------------------------------------------------------------------
+
+episodes_app = typer.Typer(
+    no_args_is_help=True, add_completion=False, help="VITRA-1M episode files and dataset directories."
+)
+app.add_typer(episodes_app, name="episodes")
+
+EXIT_INVALID = 1  # some input failed validation
+EXIT_ERROR = 2  # the command could not run (bad input, unreadable file, ...)
+
+
+@contextlib.contextmanager
+def _clean_errors() -> Iterator[None]:
+    """Turn the library's errors (all ValueErrors) and OS errors into a message and exit code 2."""
+    try:
+        yield
+    except (ValueError, OSError) as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(EXIT_ERROR) from None
+
+
+@episodes_app.command("validate")
+def episodes_validate(
+    paths: Annotated[list[Path], typer.Argument(help="Episode files, or directories searched for *.npy.")],
+    consistency: Annotated[
+        bool, typer.Option(help="Also check the cross-field relations (wrist, camera-space fields).")
+    ] = True,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Also list the valid files.")] = False,
+) -> None:
+    """Check episode files: one line per invalid file, then a summary; exit 1 if any is invalid."""
+    from handvla.episodes.validate import validate_paths
+
+    with _clean_errors():
+        checks = validate_paths(paths, consistency=consistency)
+    for check in checks:
+        if not check.valid:
+            typer.echo(f"INVALID {check.path}: {'; '.join(check.problems)}")
+        elif verbose:
+            typer.echo(f"ok      {check.path}")
+    invalid = sum(not c.valid for c in checks)
+    typer.echo(f"{len(checks) - invalid} valid, {invalid} invalid")
+    if invalid:
+        raise typer.Exit(EXIT_INVALID)
+
+
+@episodes_app.command("show")
+def episodes_show(file: Annotated[Path, typer.Argument(help="An episode .npy file.")]) -> None:
+    """Print a readable summary of one episode."""
+    from handvla.episodes.npy_io import read_episode
+    from handvla.episodes.summary import format_summary, summarize_episode
+
+    with _clean_errors():
+        summary = summarize_episode(read_episode(file))
+    typer.echo(f"episode       {file}")
+    typer.echo(format_summary(summary))
+
+
+@episodes_app.command("index")
+def episodes_index(
+    directory: Annotated[Path, typer.Argument(help="A dataset directory (with episodic_annotations/).")],
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = False,
+) -> None:
+    """Build DIR/episode_frame_index.npz and print how many samples it holds."""
+    from handvla.episodes.dataset_dir import FRAME_INDEX_FILE
+    from handvla.episodes.frame_index import build_frame_index
+
+    with _clean_errors():
+        index = build_frame_index(directory, progress=progress)
+    with_samples = int((index.samples_per_episode() > 0).sum())
+    typer.echo(
+        f"{directory / FRAME_INDEX_FILE}: {len(index)} samples from {with_samples} of "
+        f"{index.num_episodes} episodes"
+    )
+
+
+@episodes_app.command("synth")
+def episodes_synth(
+    file: Annotated[Path, typer.Argument(help="Where to write the episode (.npy).")],
+    frames: Annotated[int, typer.Option(min=1, help="Number of frames.")] = 25,
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    both_hands: Annotated[bool, typer.Option(help="Give the other hand a track and caption too.")] = True,
+) -> None:
+    """Write one synthetic episode in the official format (e.g. for the numpy 1.26 load check)."""
+    from handvla.episodes.npy_io import write_episode
+    from handvla.episodes.synthetic import make_synthetic_episode
+
+    with _clean_errors():
+        path = write_episode(file, make_synthetic_episode(frames, seed, both_hands=both_hands))
+    typer.echo(f"wrote {path}")
+
+
+@episodes_app.command("demo")
+def episodes_demo(
+    out: Annotated[Path, typer.Option(help="The dataset directory to write.")],
+    episodes: Annotated[int, typer.Option(min=1, help="Number of episodes.")] = 6,
+    frames: Annotated[int, typer.Option(min=2, help="Frames per episode.")] = 48,
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    overwrite: Annotated[
+        bool, typer.Option(help="Write into --out even when it holds something other than an earlier demo.")
+    ] = False,
+) -> None:
+    """Generate a small dataset directory of synthetic episodes, index, validate and summarise it."""
+    from handvla.episodes.demo import make_demo_dataset
+    from handvla.episodes.frame_index import sample_frames
+    from handvla.episodes.npy_io import read_episode
+
+    with _clean_errors():
+        result = make_demo_dataset(out, episodes, frames, seed, overwrite=overwrite)
+        rows = []
+        for path in result.episode_files:
+            episode = read_episode(path)
+            kept = int(episode.main_hand.kept.sum())
+            caption = episode.main_caption or f"({episode.caption_status})"
+            rows.append(
+                f"  {path.stem:<42} {episode.num_frames:>4} {episode.anno_type:>5} {kept:>4} "
+                f"{sample_frames(episode).size:>7}  {caption}"
+            )
+    typer.echo(f"dataset {result.dataset.root} ({result.dataset.name}): {len(result.episode_files)} episodes")
+    typer.echo(f"  {'episode':<42} {'T':>4} {'main':>5} {'kept':>4} {'samples':>7}  caption")
+    for row in rows:
+        typer.echo(row)
+    invalid = [c for c in result.checks if not c.valid]
+    typer.echo(f"frame index: {len(result.index)} samples -> {result.dataset.frame_index_path}")
+    typer.echo(f"validation: {len(result.checks) - len(invalid)} valid, {len(invalid)} invalid")
+    for check in invalid:
+        typer.echo(f"INVALID {check.path}: {'; '.join(check.problems)}")
+    if invalid:
+        raise typer.Exit(EXIT_INVALID)
 
 
 def main() -> None:

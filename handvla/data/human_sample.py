@@ -9,7 +9,7 @@ import numpy as np
 
 from handvla.actions.human import human_labels
 from handvla.actions.instruction import main_hand_caption, make_instruction, sub_hand_caption
-from handvla.actions.layout import SIDES
+from handvla.actions.layout import CHUNK, SIDES
 from handvla.episodes.records import Episode
 from handvla.geometry import fov_from_intrinsics, resize_intrinsics
 
@@ -51,12 +51,14 @@ def human_sample(
     rng: np.random.Generator,
     image_size: tuple[int, int] | None = None,
     image: np.ndarray | None = None,
+    chunk: int = CHUNK,
 ) -> HumanSample:
     """The sample of observation ``frame`` of ``episode``, without augmentation.
 
     ``image_size`` ``(height, width)`` is the decoded frame size (taken from ``image`` when given;
     defaults to the annotation's ``2cy x 2cx``); the intrinsics are rescaled to it. The random
-    choices (rephrasing, which caption of the other hand) are drawn from ``rng``.
+    choices (rephrasing, which caption of the other hand) are drawn from ``rng``. ``chunk`` is the
+    number of actions (16 for training; 1 for statistics, as the official computation).
     """
     T = episode.num_frames
     if not 0 <= frame < T:
@@ -78,7 +80,7 @@ def human_sample(
         }
         for side in SIDES
     }
-    labels = human_labels(frame, episode.extrinsics, hands, ranges)
+    labels = human_labels(frame, episode.extrinsics, hands, ranges, chunk)
     if image is not None:
         image_size = image.shape[:2]
     K = episode.intrinsics if image_size is None else resize_intrinsics(episode.intrinsics, image_size)

@@ -101,10 +101,12 @@ def rotation_6d_cols_to_matrix(d6: np.ndarray) -> np.ndarray:
 
 def geodesic_angle(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
     """Angle in radians of ``R1ᵀ R2``, broadcast over leading dims: ``(..., 3, 3)`` -> ``(...)``."""
-    R1 = np.asarray(R1, dtype=np.float64)
-    R2 = np.asarray(R2, dtype=np.float64)
-    trace = np.einsum("...ji,...ji->...", R1, R2)
-    return np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0))
+    R = np.swapaxes(np.asarray(R1, dtype=np.float64), -1, -2) @ np.asarray(R2, dtype=np.float64)
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
+    skew = np.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1
+    )
+    return np.arctan2(np.linalg.norm(skew, axis=-1) / 2.0, cos)  # accurate for tiny and large angles
 
 
 def orthonormality_error(R: np.ndarray) -> np.ndarray:

@@ -61,7 +61,11 @@ def test_geodesic_angle(rotations):
     R1 = rotations.reshape(-1, 3, 3)
     R2 = R1 @ g.axis_angle_to_matrix(0.3 * axis)
     np.testing.assert_allclose(g.geodesic_angle(R1, R2), 0.3, atol=1e-7)
-    np.testing.assert_allclose(g.geodesic_angle(R1, R1), 0.0, atol=1e-7)
+    np.testing.assert_allclose(g.geodesic_angle(R1, R1), 0.0, atol=1e-12)
+    tiny = R1 @ g.axis_angle_to_matrix(1e-9 * axis)
+    np.testing.assert_allclose(g.geodesic_angle(R1, tiny), 1e-9, rtol=1e-5)
+    near_pi = R1 @ g.axis_angle_to_matrix((np.pi - 1e-4) * axis)
+    np.testing.assert_allclose(g.geodesic_angle(R1, near_pi), np.pi - 1e-4, rtol=1e-6)
 
 
 def test_shape_errors_are_clear():
