@@ -8,9 +8,15 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from handvla.data.color import color_jitter
-from handvla.data.human_sample import HumanSample
+from handvla.data.human_sample import HumanSample, human_sample
 from handvla.data.label_transform import transform_sample_labels
-from handvla.data.virtual_camera import VirtualCameraConfig, sample_virtual_camera, warp_image
+from handvla.data.virtual_camera import (
+    VirtualCameraConfig,
+    palm_trajectory,
+    sample_virtual_camera,
+    warp_image,
+)
+from handvla.episodes.records import Episode
 from handvla.geometry import fov_from_intrinsics
 
 
@@ -55,3 +61,19 @@ def augment_sample(
         current_state=state,
         current_state_mask=state_mask,
     )
+
+
+def training_sample(
+    episode: Episode,
+    frame: int,
+    rng: np.random.Generator,
+    augment: AugmentConfig | None = None,
+    image: np.ndarray | None = None,
+) -> HumanSample:
+    """The sample of ``frame`` of ``episode``, augmented when ``augment`` is given (the trajectory
+    kept in view is the main hand's palm from ``frame`` to the episode end)."""
+    sample = human_sample(episode, frame, rng, image=image)
+    if augment is None:
+        return sample
+    trajectory = palm_trajectory(episode.main_hand.joints_worldspace[frame:], episode.extrinsics[frame])
+    return augment_sample(sample, trajectory, rng, augment)

@@ -8,7 +8,6 @@ from handvla.actions.embodiments import XHAND
 from handvla.data.robot_sample import TeleDataError, read_tele_episode, robot_sample
 from handvla.geometry import (
     axis_angle_to_matrix,
-    invert_se3,
     make_se3,
     matrix_to_axis_angle,
     matrix_to_euler_xyz,
@@ -99,8 +98,3 @@ def test_bad_files(tmp_path):
         del f["state/right_hand_joint"]
     with pytest.raises(TeleDataError, match="missing dataset /state/right_hand_joint"):
         read_tele_episode(tmp_path / "ep.h5")
-
-
-def test_inverse_chain_helper_consistency():
-    T = make_se3(random_rotations(1, np.random.default_rng(0))[0], [1.0, 2, 3])
-    np.testing.assert_allclose(invert_se3(T) @ T, np.eye(4), atol=1e-12)

@@ -1,38 +1,20 @@
-"""The `handvla` command line: thin layers over library functions."""
+"""`handvla episodes ...`: VITRA-1M episode files and dataset directories."""
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
+from handvla.cli.common import EXIT_INVALID, clean_errors
 
-# --- episodes -------------------------------------------------------------------------------------
-
-episodes_app = typer.Typer(
+app = typer.Typer(
     no_args_is_help=True, add_completion=False, help="VITRA-1M episode files and dataset directories."
 )
-app.add_typer(episodes_app, name="episodes")
-
-EXIT_INVALID = 1  # some input failed validation
-EXIT_ERROR = 2  # the command could not run (bad input, unreadable file, ...)
 
 
-@contextlib.contextmanager
-def _clean_errors() -> Iterator[None]:
-    """Turn the library's errors (all ValueErrors) and OS errors into a message and exit code 2."""
-    try:
-        yield
-    except (ValueError, OSError) as err:
-        typer.echo(f"error: {err}", err=True)
-        raise typer.Exit(EXIT_ERROR) from None
-
-
-@episodes_app.command("validate")
+@app.command("validate")
 def episodes_validate(
     paths: Annotated[list[Path], typer.Argument(help="Episode files, or directories searched for *.npy.")],
     consistency: Annotated[
@@ -43,7 +25,7 @@ def episodes_validate(
     """Check episode files: one line per invalid file, then a summary; exit 1 if any is invalid."""
     from handvla.episodes.validate import validate_paths
 
-    with _clean_errors():
+    with clean_errors():
         checks = validate_paths(paths, consistency=consistency)
     for check in checks:
         if not check.valid:
@@ -56,19 +38,19 @@ def episodes_validate(
         raise typer.Exit(EXIT_INVALID)
 
 
-@episodes_app.command("show")
+@app.command("show")
 def episodes_show(file: Annotated[Path, typer.Argument(help="An episode .npy file.")]) -> None:
     """Print a readable summary of one episode."""
     from handvla.episodes.npy_io import read_episode
     from handvla.episodes.summary import format_summary, summarize_episode
 
-    with _clean_errors():
+    with clean_errors():
         summary = summarize_episode(read_episode(file))
     typer.echo(f"episode       {file}")
     typer.echo(format_summary(summary))
 
 
-@episodes_app.command("index")
+@app.command("index")
 def episodes_index(
     directory: Annotated[Path, typer.Argument(help="A dataset directory (with episodic_annotations/).")],
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = False,
@@ -77,7 +59,7 @@ def episodes_index(
     from handvla.episodes.dataset_dir import FRAME_INDEX_FILE
     from handvla.episodes.frame_index import build_frame_index
 
-    with _clean_errors():
+    with clean_errors():
         index = build_frame_index(directory, progress=progress)
     with_samples = int((index.samples_per_episode() > 0).sum())
     typer.echo(
@@ -86,7 +68,7 @@ def episodes_index(
     )
 
 
-@episodes_app.command("synth")
+@app.command("synth")
 def episodes_synth(
     file: Annotated[Path, typer.Argument(help="Where to write the episode (.npy).")],
     frames: Annotated[int, typer.Option(min=1, help="Number of frames.")] = 25,
@@ -97,12 +79,12 @@ def episodes_synth(
     from handvla.episodes.npy_io import write_episode
     from handvla.episodes.synthetic import make_synthetic_episode
 
-    with _clean_errors():
+    with clean_errors():
         path = write_episode(file, make_synthetic_episode(frames, seed, both_hands=both_hands))
     typer.echo(f"wrote {path}")
 
 
-@episodes_app.command("demo")
+@app.command("demo")
 def episodes_demo(
     out: Annotated[Path, typer.Option(help="The dataset directory to write.")],
     episodes: Annotated[int, typer.Option(min=1, help="Number of episodes.")] = 6,
@@ -117,7 +99,7 @@ def episodes_demo(
     from handvla.episodes.frame_index import sample_frames
     from handvla.episodes.npy_io import read_episode
 
-    with _clean_errors():
+    with clean_errors():
         result = make_demo_dataset(out, episodes, frames, seed, overwrite=overwrite)
         rows = []
         for path in result.episode_files:
@@ -141,5 +123,38 @@ def episodes_demo(
         raise typer.Exit(EXIT_INVALID)
 
 
-def main() -> None:
-    app()
+@app.command("sample")
+def episodes_sample(
+    file: Annotated[Path, typer.Argument(help="An episode .npy file.")],
+    frame: Annotated[int, typer.Option(help="The observation frame (episode-local, 0-based).")],
+    augment: Annotated[bool, typer.Option(help="Apply the training augmentation (labels only).")] = True,
+    seed: Annotated[int, typer.Option(help="Seed of the random choices (rephrasing, augmentation).")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """The training sample of one frame: instruction, actions (16x102), masks, state (122), FoV (rad)."""
+    import json
+
+    import numpy as np
+
+    from handvla.data.augment import AugmentConfig, training_sample
+    from handvla.episodes.npy_io import read_episode
+
+    with clean_errors():
+        sample = training_sample(
+            read_episode(file), frame, np.random.default_rng(seed), AugmentConfig() if augment else None
+        )
+    if as_json:
+        typer.echo(json.dumps(sample.to_json()))
+        return
+    np.set_printoptions(precision=5, suppress=True, linewidth=110)
+    typer.echo(f"instruction         {sample.instruction}")
+    typer.echo(f"fov (deg)           {np.rad2deg(sample.fov)}")
+    typer.echo(f"current_state_mask  {sample.current_state_mask}  (left, right)")
+    valid = sample.action_mask.sum(axis=0)
+    typer.echo(f"valid actions       left {valid[0]}, right {valid[1]}")
+    for i, side in enumerate(("left", "right")):
+        if sample.current_state_mask[i]:
+            base = 61 * i
+            typer.echo(f"{side} state t, R     {sample.current_state[base : base + 6]}")
+        if sample.action_mask[0, i]:
+            typer.echo(f"{side} action 0 Δt,ΔR  {sample.action_list[0, 51 * i : 51 * i + 6]}")

@@ -1,0 +1,15 @@
+"""The `handvla` command line: thin layers over library functions."""
+
+from __future__ import annotations
+
+import typer
+
+from handvla.cli import episodes, stats
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
+app.add_typer(episodes.app, name="episodes")
+app.add_typer(stats.app, name="stats")
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,42 @@
+"""`handvla stats ...`: normalisation statistics of datasets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from handvla.cli.common import clean_errors
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, help="Normalisation statistics.")
+
+
+@app.command("compute")
+def stats_compute(
+    dataset: Annotated[
+        Path, typer.Argument(help="A dataset directory, an official root, or episode files' dir.")
+    ],
+    out: Annotated[Path, typer.Option(help="Where to write the statistics JSON (official layout).")],
+    seed: Annotated[int, typer.Option(help="Seed of the random caption choices.")] = 0,
+) -> None:
+    """Per-hand mean / std of actions and states over every sample (flips in expectation)."""
+    from handvla.actions.normalization import combine_statistics
+    from handvla.data.sources import open_sources
+    from handvla.data.statistics import human_statistics
+
+    with clean_errors():
+        sources = open_sources(dataset)
+        per_source = []
+        for source in sources:
+            pairs = source.index.index_frame_pair
+            ids = source.index.index_to_episode_id
+            groups = [(str(ids[e]), pairs[pairs[:, 0] == e, 1]) for e in sorted(set(pairs[:, 0].tolist()))]
+            episodes = ((source.episode(eid), frames) for eid, frames in groups)
+            per_source.append(human_statistics(episodes, source.name, seed=seed, total=len(groups)))
+        if len(per_source) == 1:
+            stats = per_source[0]
+        else:
+            stats = combine_statistics(per_source, [len(s) for s in sources], dataset_name=dataset.name)
+        stats.save(out)
+    typer.echo(f"wrote {out}: {stats.kind} statistics of {', '.join(s.name for s in sources)}")

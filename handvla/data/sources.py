@@ -1,0 +1,164 @@
+"""Where training data comes from: our dataset directories and the official VITRA-1M layout.
+
+`open_sources(path)` accepts
+
+* a handvla dataset directory (``dataset.json`` + ``episodic_annotations/``; videos as its
+  ``dataset.json`` says);
+* an official VITRA-1M root (``Annotation/{name}/episodic_annotations`` for every dataset, videos in
+  ``Video/{Prefix}_root/`` named by the official rules of the episode-name prefix);
+* one official dataset folder (``episodic_annotations/`` without ``dataset.json``), or a plain
+  directory of episode files (e.g. the official example next to its clip); their videos are looked
+  up beside the episodes, in ``videos/``, or in ``../../Video/{Prefix}_root``.
+
+The frame index is read from ``episode_frame_index.npz`` when present and built in memory otherwise.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from handvla.episodes.dataset_dir import (
+    DATASET_JSON,
+    EPISODES_DIR,
+    FRAME_INDEX_FILE,
+    DatasetDir,
+    list_episode_files,
+)
+from handvla.episodes.frame_index import FrameIndex, frame_index_from_episodes, read_frame_index
+from handvla.episodes.npy_io import read_episode
+from handvla.episodes.records import Episode
+from handvla.video.errors import VideoError
+from handvla.video.naming import OFFICIAL_VIDEO_RULES, dataset_prefix, resolve_video_frame
+
+
+class SourceError(ValueError):
+    """A data path that is none of the accepted layouts."""
+
+
+@dataclass
+class EpisodeSource:
+    """One dataset: its episode files, frame index, and how to find the video of an episode.
+
+    ``video_roots`` are searched in order; ``naming`` is a format rule (``"{video_name}.mp4"``) or
+    ``None`` for the official rule of each episode's name prefix.
+    """
+
+    name: str
+    root: Path
+    files: dict[str, Path]
+    index: FrameIndex
+    video_roots: list[Path]
+    naming: str | None = None
+    clip_len: int | None = None
+    cache_size: int = 256
+    _cache: OrderedDict[str, Episode] = field(default_factory=OrderedDict, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def episode(self, episode_id: str) -> Episode:
+        """The episode ``episode_id``, read once and kept in an LRU cache."""
+        if episode_id in self._cache:
+            self._cache.move_to_end(episode_id)
+            return self._cache[episode_id]
+        try:
+            path = self.files[episode_id]
+        except KeyError:
+            raise SourceError(
+                f"{self.root}: the frame index names episode {episode_id!r}, which has no file"
+            ) from None
+        episode = read_episode(path)
+        self._cache[episode_id] = episode
+        if len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return episode
+
+    def sample(self, i: int) -> tuple[str, Episode, int]:
+        """``(episode id, episode, frame)`` of sample ``i``."""
+        episode_id, frame = self.index.sample(i)
+        return episode_id, self.episode(episode_id), frame
+
+    def video_frame(self, episode_id: str, episode: Episode, frame: int) -> tuple[Path, int]:
+        """``(video file, frame inside it)`` holding episode frame ``frame``."""
+        rule = self.naming or dataset_prefix(episode_id)
+        raw = int(episode.video_decode_frame[frame])
+        for root in self.video_roots:
+            path, inner = resolve_video_frame(
+                root, rule, episode.video_name, raw, self.clip_len, must_exist=False
+            )
+            if path.is_file():
+                return path, inner
+        tried = ", ".join(str(r) for r in self.video_roots) or "(no video directory)"
+        raise VideoError(
+            Path(episode.video_name), f"no video for episode {episode_id} (rule {rule!r}) under {tried}"
+        )
+
+
+def _index(root: Path, files: dict[str, Path]) -> FrameIndex:
+    if (root / FRAME_INDEX_FILE).is_file():
+        return read_frame_index(root / FRAME_INDEX_FILE)
+    return frame_index_from_episodes((stem, read_episode(path)) for stem, path in sorted(files.items()))
+
+
+def _files(directory: Path) -> dict[str, Path]:
+    """Episode files of a dataset directory (``directory/episodic_annotations``), or of a plain folder."""
+    if (directory / EPISODES_DIR).is_dir():
+        return {p.stem: p for p in list_episode_files(directory)}
+    return {p.stem: p for p in sorted(directory.glob("*.npy")) if not p.name.startswith(".")}
+
+
+def _official_video_roots(annotation_dir: Path, files: dict[str, Path]) -> list[Path]:
+    roots = [annotation_dir, annotation_dir / "videos"]
+    video_dir = annotation_dir.parent.parent / "Video"
+    for prefix in sorted({dataset_prefix(stem) for stem in files}):
+        if prefix in OFFICIAL_VIDEO_RULES:
+            roots.append(video_dir / f"{prefix}_root")
+    return roots
+
+
+def open_sources(path: str | Path, clip_len: int | None = None) -> list[EpisodeSource]:
+    """The datasets under ``path`` (see the module docstring)."""
+    path = Path(path)
+    if not path.is_dir():
+        raise SourceError(f"{path}: not a directory")
+    if (path / DATASET_JSON).is_file():
+        dataset = DatasetDir.open(path)
+        files = _files(path)
+        return [
+            EpisodeSource(
+                name=dataset.name,
+                root=path,
+                files=files,
+                index=_index(path, files),
+                video_roots=[dataset.video_dir],
+                naming=dataset.info.videos.pattern,
+                clip_len=clip_len,
+            )
+        ]
+    if (path / "Annotation").is_dir():
+        sources = []
+        for sub in sorted(p for p in (path / "Annotation").iterdir() if (p / EPISODES_DIR).is_dir()):
+            sources.extend(open_sources(sub, clip_len))
+        if not sources:
+            raise SourceError(
+                f"{path}: an official root, but Annotation/ holds no dataset with {EPISODES_DIR}/"
+            )
+        return sources
+    files = _files(path)
+    if not files:
+        raise SourceError(
+            f"{path}: no episodes (expected a dataset directory with {DATASET_JSON}, an official root with "
+            f"Annotation/, or .npy episode files)"
+        )
+    return [
+        EpisodeSource(
+            name=path.name.replace("_", "-") or "dataset",
+            root=path,
+            files=files,
+            index=_index(path, files),
+            video_roots=_official_video_roots(path, files),
+            clip_len=clip_len,
+        )
+    ]
