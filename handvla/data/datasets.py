@@ -1,0 +1,195 @@
+"""Torch datasets of training samples, normalised and padded to the model's unified spaces.
+
+Every item is a dict (official spec §3.4 step 11, §4.1)::
+
+    image               (H, W, 3) uint8 RGB observation (absent when images are not loaded)
+    instruction         str, "Left hand: ... Right hand: ..."
+    actions             (16, 192) float32, normalised, masked entries 0
+    action_masks        (16, 192) bool
+    current_state       (212,) float32, normalised, masked entries 0
+    current_state_mask  (212,) bool
+    fov                 (2,) float32 radians
+    dataset_name        str
+
+Raw vectors are Gaussian-normalised first and padded after, so masked entries are exactly 0 in
+normalised space. Random choices (captions, augmentation) come from a generator seeded by
+``(seed, epoch, index)``, so an item is reproducible and a resumed run sees the same data. Video
+readers are opened lazily inside each worker process. Use DataLoader workers with
+``multiprocessing_context="spawn"``: FFmpeg's state does not survive a fork once the parent process
+has decoded a video (the workers then hang).
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from torch.utils.data import Dataset
+
+from handvla.actions.embodiments import Embodiment
+from handvla.actions.normalization import Statistics
+from handvla.actions.unified import pad_actions, pad_human_state
+from handvla.data.augment import AugmentConfig, training_sample
+from handvla.data.robot_sample import read_tele_episode, robot_sample
+from handvla.data.sources import EpisodeSource
+from handvla.video.reader import VideoReader
+
+
+class _Readers:
+    """A small per-process LRU of open video readers (never shared across a fork)."""
+
+    def __init__(self, size: int = 4):
+        self.size = size
+        self._pid = os.getpid()
+        self._open: OrderedDict[Path, VideoReader] = OrderedDict()
+
+    def frame(self, path: Path, index: int) -> np.ndarray:
+        if os.getpid() != self._pid:  # forked into a worker: drop the parent's handles
+            self._open = OrderedDict()
+            self._pid = os.getpid()
+        reader = self._open.get(path)
+        if reader is None:
+            reader = VideoReader(path, threads=1)  # one decoding thread: the workers give the parallelism
+            self._open[path] = reader
+            if len(self._open) > self.size:
+                self._open.popitem(last=False)[1].close()
+        self._open.move_to_end(path)
+        return reader.frame(index)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"size": self.size}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["size"])
+
+
+def _item(instruction: str, image, actions, action_masks, state, state_mask, fov, name) -> dict[str, Any]:
+    item = {
+        "instruction": instruction,
+        "actions": np.asarray(actions, dtype=np.float32),
+        "action_masks": np.asarray(action_masks, dtype=bool),
+        "current_state": np.asarray(state, dtype=np.float32),
+        "current_state_mask": np.asarray(state_mask, dtype=bool),
+        "fov": np.asarray(fov, dtype=np.float32),
+        "dataset_name": name,
+    }
+    if image is not None:
+        item["image"] = image
+    return item
+
+
+class HumanFrameDataset(Dataset):
+    """The (episode, frame) samples of one human-data source."""
+
+    def __init__(
+        self,
+        source: EpisodeSource,
+        statistics: Statistics,
+        augment: AugmentConfig | None = None,
+        load_images: bool = True,
+        seed: int = 0,
+    ):
+        self.source = source
+        self.statistics = statistics.expect("human")
+        self.augment = augment
+        self.load_images = load_images
+        self.seed = seed
+        self.epoch = 0
+        self._readers = _Readers()
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        episode_id, episode, frame = self.source.sample(int(index))
+        image = None
+        if self.load_images:
+            path, inner = self.source.video_frame(episode_id, episode, frame)
+            image = self._readers.frame(path, inner)
+        rng = np.random.default_rng([self.seed, self.epoch, int(index)])
+        sample = training_sample(episode, frame, rng, self.augment, image)
+        actions, action_masks = pad_actions(
+            self.statistics.normalize_action(sample.action_list), sample.action_mask
+        )
+        state, state_mask = pad_human_state(
+            self.statistics.normalize_state(sample.current_state), sample.current_state_mask
+        )
+        return _item(
+            sample.instruction,
+            sample.image,
+            actions,
+            action_masks,
+            state,
+            state_mask,
+            sample.fov,
+            self.source.name,
+        )
+
+
+class RobotFrameDataset(Dataset):
+    """Every frame of teleoperation episodes (``<id>.h5`` + video), mapped onto the human layout
+    through ``embodiment``. Robot samples are not augmented (no hand trajectory to keep in view)."""
+
+    def __init__(
+        self,
+        episode_files: Sequence[str | Path],
+        statistics: Statistics,
+        embodiment: Embodiment,
+        load_images: bool = True,
+        name: str = "robot",
+    ):
+        self.statistics = statistics.expect("robot")
+        self.embodiment = embodiment
+        self.load_images = load_images
+        self.name = name
+        self.episodes = [read_tele_episode(p) for p in episode_files]
+        self._pairs = [(e, f) for e, ep in enumerate(self.episodes) for f in range(ep.num_frames - 1)]
+        self._readers = _Readers()
+
+    def __len__(self) -> int:
+        return len(self._pairs)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        e, frame = self._pairs[int(index)]
+        episode = self.episodes[e]
+        image = self._readers.frame(episode.video_path, frame) if self.load_images else None
+        sample = robot_sample(episode, frame, image)
+        actions, action_masks = self.embodiment.actions_to_human(
+            self.statistics.normalize_action(sample.action_list), sample.action_mask
+        )
+        state, state_mask = self.embodiment.state_to_human(
+            self.statistics.normalize_state(sample.current_state), sample.current_state_mask
+        )
+        return _item(
+            sample.instruction, image, actions, action_masks, state, state_mask, sample.fov, self.name
+        )
+
+
+class MixtureDataset(Dataset):
+    """Several datasets addressed by ``(dataset id, index)`` pairs (see `WeightedMixtureSampler`)."""
+
+    def __init__(self, datasets: Sequence[Dataset]):
+        self.datasets = list(datasets)
+
+    @property
+    def sizes(self) -> list[int]:
+        return [len(d) for d in self.datasets]
+
+    def set_epoch(self, epoch: int) -> None:
+        for d in self.datasets:
+            if hasattr(d, "set_epoch"):
+                d.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return sum(self.sizes)
+
+    def __getitem__(self, item: tuple[int, int]) -> dict[str, Any]:
+        dataset_id, index = item
+        return self.datasets[dataset_id][index]

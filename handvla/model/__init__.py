@@ -1,0 +1,1 @@
+"""The VITRA VLA: PaliGemma backbone, FoV and cognition tokens, diffusion action expert."""

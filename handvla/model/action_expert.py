@@ -1,0 +1,478 @@
+"""The VITRA diffusion action expert: a causal DiT over ``[cond, state, a_1 … a_16]`` (official spec §1.6).
+
+The DiT predicts the diffusion noise ε of a 16-step chunk of 192-d (zero-padded, normalised) actions,
+conditioned on the VLM cognition feature (token 0 and, through adaLN, every block) and the robot/human
+state (token 1). Parameter names equal the official ``act_model.net.*`` keys, so the released VITRA
+weights load strictly (:meth:`ActionExpert.from_official_state_dict`).
+
+Sampling (:meth:`ActionExpert.sample`) is DDIM with classifier-free guidance. Everything that does not
+depend on the noisy actions — the cognition/null-condition and state embeddings, the timestep
+embeddings and all adaLN modulations of all steps — is computed once per call in batched matmuls;
+each step only embeds the actions and runs the attention/MLP stacks.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from handvla.actions.layout import CHUNK, UNIFIED_ACTION_DIM, UNIFIED_STATE_DIM, LossComponent
+from handvla.model.diffusion import NoiseSchedule, ddim_sample_loop, ddim_steps, diffusion_loss
+from handvla.model.dit_layers import (
+    ActionEmbedder,
+    ConditionEmbedder,
+    DiTBlock,
+    FinalLayer,
+    QKNorm,
+    StateEmbedder,
+    TimestepEmbedder,
+    causal_mask,
+)
+
+OFFICIAL_PREFIX = "act_model.net."
+TOKEN_SIZE = 2304  # PaliGemma-2-3B text hidden size
+
+PRESETS: dict[str, tuple[int, int, int]] = {
+    # name: (depth, hidden size, heads)
+    "DiT-T": (3, 256, 4),
+    "DiT-S": (6, 384, 4),
+    "DiT-M": (12, 384, 6),
+    "DiT-B": (12, 768, 12),
+    "DiT-L": (24, 1024, 16),
+}
+
+
+@dataclass(frozen=True)
+class ActionExpertConfig:
+    """Sizes of the action expert.
+
+    ``size`` is a preset name (``DiT-T/S/M/B/L``) whose depth, width and heads fill the fields left as
+    ``None`` (explicit values must agree with the preset), or ``"custom"`` with all three given. The
+    official model is ``DiT-B`` with token_size 2304, 192-d actions, 212-d states, 16-step chunks.
+    """
+
+    size: str = "DiT-B"
+    hidden_size: int | None = None
+    depth: int | None = None
+    num_heads: int | None = None
+    mlp_ratio: float = 4.0
+    token_size: int = TOKEN_SIZE
+    action_dim: int = UNIFIED_ACTION_DIM
+    state_dim: int = UNIFIED_STATE_DIM
+    chunk_size: int = CHUNK
+    class_dropout_prob: float = 0.1
+    qk_norm: QKNorm = "variance"
+
+    def __post_init__(self) -> None:
+        given = (self.depth, self.hidden_size, self.num_heads)
+        if self.size in PRESETS:
+            preset = PRESETS[self.size]
+            for name, value, want in zip(("depth", "hidden_size", "num_heads"), given, preset, strict=True):
+                if value is not None and value != want:
+                    raise ValueError(f"{self.size} has {name}={want}, got {value} (use size='custom')")
+            depth, hidden, heads = preset
+        elif self.size == "custom":
+            if None in given:
+                raise ValueError("size='custom' needs depth, hidden_size and num_heads")
+            depth, hidden, heads = given
+        else:
+            raise ValueError(f"unknown DiT size {self.size!r}; expected one of {[*PRESETS, 'custom']}")
+        if hidden % heads:
+            raise ValueError(f"hidden_size {hidden} is not divisible by num_heads {heads}")
+        if self.qk_norm not in ("variance", "rms"):
+            raise ValueError(f"qk_norm must be 'variance' or 'rms', got {self.qk_norm!r}")
+        object.__setattr__(self, "depth", depth)
+        object.__setattr__(self, "hidden_size", hidden)
+        object.__setattr__(self, "num_heads", heads)
+
+    @property
+    def num_tokens(self) -> int:
+        """Sequence length: condition + state + chunk actions (18 officially)."""
+        return self.chunk_size + 2
+
+
+class StateDictMismatchError(ValueError):
+    """An official state dict does not fit the action expert (missing/unexpected keys, wrong shapes)."""
+
+
+class ActionExpert(nn.Module):
+    """The official DiT action expert (``act_model.net``).
+
+    Sub-modules: ``x_embedder`` (noisy actions + mask), ``t_embedder`` (timestep), ``z_embedder``
+    (cognition feature, CFG null condition ``uncondition``), ``state_embedder``,
+    ``positional_embedding`` ``[chunk+2, H]``, ``blocks`` (adaLN-Zero, causal attention), ``final_layer``.
+    """
+
+    def __init__(self, config: ActionExpertConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or ActionExpertConfig()
+        hidden = config.hidden_size
+        assert hidden is not None and config.depth is not None and config.num_heads is not None
+        self.x_embedder = ActionEmbedder(config.action_dim, hidden)
+        self.t_embedder = TimestepEmbedder(hidden)
+        self.z_embedder = ConditionEmbedder(config.token_size, hidden, config.class_dropout_prob)
+        self.state_embedder = StateEmbedder(config.state_dim, hidden)
+        self.positional_embedding = nn.Parameter(torch.zeros(config.num_tokens, hidden))
+        self.blocks = nn.ModuleList(
+            DiTBlock(hidden, config.num_heads, config.mlp_ratio, config.qk_norm) for _ in range(config.depth)
+        )
+        self.final_layer = FinalLayer(hidden, config.action_dim)
+        self.schedule = NoiseSchedule.cosine()
+        self.initialize_weights()
+
+    # ------------------------------------------------------------------ construction / loading
+
+    def initialize_weights(self) -> None:
+        """The official initialisation (spec §1.6): xavier-uniform linears with zero bias, N(0, 0.02)
+        embedders, ``H^-0.5·randn`` positions, zeroed adaLN and output linears (adaLN-Zero)."""
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                nn.init.xavier_uniform_(module.weight)
+                nn.init.zeros_(module.bias)
+        for seq in (self.x_embedder.projector, self.state_embedder.projector):
+            for module in seq:
+                if isinstance(module, nn.Linear):
+                    nn.init.normal_(module.weight, std=0.02)
+                    nn.init.zeros_(module.bias)
+        nn.init.normal_(self.z_embedder.uncondition, std=0.02)
+        nn.init.normal_(self.z_embedder.linear.weight, std=0.02)
+        nn.init.zeros_(self.z_embedder.linear.bias)
+        nn.init.normal_(self.t_embedder.mlp[0].weight, std=0.02)
+        nn.init.normal_(self.t_embedder.mlp[2].weight, std=0.02)
+        with torch.no_grad():
+            self.positional_embedding.copy_(
+                torch.randn_like(self.positional_embedding) * self.config.hidden_size**-0.5
+            )
+        zeroed = [blk.adaLN_modulation[-1] for blk in self.blocks]
+        zeroed += [self.final_layer.adaLN_modulation[-1], self.final_layer.linear]
+        for module in zeroed:
+            nn.init.zeros_(module.weight)
+            nn.init.zeros_(module.bias)
+        for blk in self.blocks:
+            nn.init.ones_(blk.attn.q_norm.weight)
+            nn.init.ones_(blk.attn.k_norm.weight)
+
+    @classmethod
+    def from_official_state_dict(
+        cls,
+        state_dict: Mapping[str, Tensor],
+        *,
+        qk_norm: QKNorm = "variance",
+        class_dropout_prob: float = 0.1,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float32,
+    ) -> ActionExpert:
+        """Build the action expert whose size fits ``state_dict`` and load it strictly.
+
+        ``state_dict`` holds the official DiT tensors, either bare (``x_embedder.projector.0.weight``, …)
+        or with the ``act_model.net.`` prefix, in which case keys outside that prefix (backbone, FoV MLP,
+        cognition token of a full VITRA checkpoint) are ignored. Raises :class:`StateDictMismatchError`
+        listing missing/unexpected keys and shape mismatches.
+        """
+        sd = strip_official_prefix(state_dict)
+        config = config_from_state_dict(sd, qk_norm=qk_norm, class_dropout_prob=class_dropout_prob)
+        with torch.device("meta"):
+            model = cls(config)
+        check_state_dict(model, sd)
+        model = model.to_empty(device=device).to(dtype)
+        model.load_state_dict(sd, strict=True)
+        return model
+
+    # ------------------------------------------------------------------ forward pieces
+
+    @property
+    def _dtype(self) -> torch.dtype:
+        return self.positional_embedding.dtype
+
+    def _cognition(self, cognition: Tensor) -> Tensor:
+        """``[N, T]`` or ``[N, 1, T]`` → ``[N, 1, T]`` in the parameter dtype."""
+        if cognition.dim() == 2:
+            cognition = cognition.unsqueeze(1)
+        if cognition.dim() != 3 or cognition.shape[1:] != (1, self.config.token_size):
+            raise ValueError(
+                f"cognition must be [N, {self.config.token_size}] or [N, 1, {self.config.token_size}], "
+                f"got {list(cognition.shape)}"
+            )
+        return cognition.to(self._dtype)
+
+    def _check_actions(self, x: Tensor, name: str) -> None:
+        want = (self.config.chunk_size, self.config.action_dim)
+        if x.dim() != 3 or tuple(x.shape[1:]) != want:
+            raise ValueError(f"{name} must be [N, {want[0]}, {want[1]}], got {list(x.shape)}")
+
+    def embed_state(self, state: Tensor, state_mask: Tensor) -> Tensor:
+        """state, state_mask ``[N, S]`` (mask bool or float) → state token ``[N, 1, H]``."""
+        if state.dim() != 2 or state.shape[1] != self.config.state_dim or state_mask.shape != state.shape:
+            raise ValueError(
+                f"state and state_mask must be [N, {self.config.state_dim}], "
+                f"got {list(state.shape)} and {list(state_mask.shape)}"
+            )
+        return self.state_embedder(state.to(self._dtype), state_mask.to(self._dtype))
+
+    def _denoise(
+        self, x_emb: Tensor, z_emb: Tensor, s_emb: Tensor, block_mods: Sequence[Tensor], final_mod: Tensor
+    ) -> Tensor:
+        """Run the token stack.
+
+        Args:
+            x_emb: embedded actions ``[N, C, H]``.
+            z_emb, s_emb: condition and state tokens ``[N, 1, H]``.
+            block_mods: per block, the adaLN modulation ``[N, 6H]`` of c = z_emb + t_emb.
+            final_mod: the final layer's (shift, scale) ``[N, 2H]``.
+
+        Returns:
+            ε̂ for the action tokens ``[N, C, A]``.
+        """
+        x = torch.cat([z_emb, s_emb, x_emb], dim=1) + self.positional_embedding
+        mask = causal_mask(x.shape[1], x.device, x.dtype)
+        for block, mod in zip(self.blocks, block_mods, strict=True):
+            x = block.forward_modulated(x, mod, mask)
+        return self.final_layer.forward_modulated(x[:, 2:], final_mod)
+
+    def predict_noise(
+        self,
+        x_t: Tensor,
+        action_mask: Tensor,
+        t: Tensor,
+        cognition: Tensor,
+        state: Tensor,
+        state_mask: Tensor,
+        *,
+        force_drop: Tensor | None = None,
+    ) -> Tensor:
+        """One DiT forward: the predicted noise ε̂.
+
+        Args:
+            x_t: noisy actions ``[N, 16, 192]`` (masked here; masked entries do not matter).
+            action_mask: ``[N, 16, 192]`` bool or 0/1 float; appended as input channels.
+            t: int64 timesteps ``[N]`` (or 0-d) in 0..99.
+            cognition: raw cognition feature ``[N, token_size]`` or ``[N, 1, token_size]``.
+            state, state_mask: ``[N, 212]``; the state is masked here.
+            force_drop: optional bool ``[N]``: rows whose condition is replaced by ``uncondition``.
+                Without it, rows are dropped with ``class_dropout_prob`` in train mode, never in eval.
+
+        Returns:
+            ε̂ ``[N, 16, 192]``.
+        """
+        self._check_actions(x_t, "x_t")
+        self._check_actions(action_mask, "action_mask")
+        n = x_t.shape[0]
+        mask = action_mask.to(self._dtype)
+        x_emb = self.x_embedder(x_t.to(self._dtype), mask)
+        z_emb = self.z_embedder(self._cognition(cognition), force_drop)
+        s_emb = self.embed_state(state, state_mask)
+        t = t.to(x_t.device)
+        if t.dim() == 0:
+            t = t.expand(n)
+        c = z_emb[:, 0] + self.t_embedder(t)
+        block_mods = [block.modulation(c) for block in self.blocks]
+        return self._denoise(x_emb, z_emb, s_emb, block_mods, self.final_layer.modulation(c))
+
+    def forward(self, *args: Any, **kwargs: Any) -> Tensor:
+        """Alias of :meth:`predict_noise`."""
+        return self.predict_noise(*args, **kwargs)
+
+    # ------------------------------------------------------------------ training
+
+    def loss(
+        self,
+        cognition: Tensor,
+        actions: Tensor,
+        action_mask: Tensor,
+        state: Tensor,
+        state_mask: Tensor,
+        components: str | Sequence[LossComponent] = "human",
+        repeats: int = 1,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """The official training loss; see :func:`handvla.model.diffusion.diffusion_loss`.
+
+        ``actions``/``action_mask`` ``[B, 16, 192]``, ``state``/``state_mask`` ``[B, 212]``, cognition
+        ``[B, T]`` or ``[B, 1, T]``; ``repeats`` diffusion steps per sample (8 pretrain, 2 finetune).
+        Returns ``(total, {component: L_c})``.
+        """
+        return diffusion_loss(
+            self,
+            cognition,
+            actions,
+            action_mask,
+            state,
+            state_mask,
+            components,
+            repeats,
+            self.schedule,
+            generator,
+        )
+
+    # ------------------------------------------------------------------ inference
+
+    @torch.no_grad()
+    def sample(
+        self,
+        cognition: Tensor,
+        state: Tensor,
+        state_mask: Tensor,
+        action_mask: Tensor,
+        num_steps: int = 10,
+        cfg_scale: float = 5.0,
+        noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+        *,
+        cache_condition: bool = True,
+    ) -> Tensor:
+        """DDIM (η = 0) sampling with classifier-free guidance.
+
+        Args:
+            cognition: ``[N, token_size]`` or ``[N, 1, token_size]`` (tile it for several samples).
+            state, state_mask: ``[N, 212]``.
+            action_mask: ``[N, 16, 192]`` bool or float.
+            num_steps: DDIM steps on the 100-step schedule (10 → timesteps 90, 80, …, 0).
+            cfg_scale: guidance scale s; ``ε = ε_u + s(ε_c − ε_u)`` where the unconditional branch uses
+                the learned ``uncondition`` vector in place of the raw cognition feature and keeps the
+                state. ``cfg_scale <= 1`` runs the conditional branch only.
+            noise: the initial x_T ``[N, 16, 192]`` (shared by both CFG branches); drawn from
+                ``generator`` when omitted.
+            cache_condition: compute condition/state/timestep embeddings and all adaLN modulations once
+                (default). ``False`` recomputes everything with :meth:`predict_noise` at every step,
+                as the official loop does (reference/benchmark baseline; same result to float rounding).
+
+        Returns:
+            actions ``[N, 16, 192]`` multiplied by the action mask (normalised units). Never drops
+            the condition, whatever the train/eval mode.
+        """
+        self._check_actions(action_mask, "action_mask")
+        cog = self._cognition(cognition)
+        n, device, dtype = cog.shape[0], cog.device, self._dtype
+        amask = action_mask.to(device=device, dtype=dtype)
+        steps = ddim_steps(num_steps, self.schedule)
+        if noise is None:
+            noise = torch.randn(amask.shape, generator=generator, device=device, dtype=dtype)
+        else:
+            self._check_actions(noise, "noise")
+            noise = noise.to(device=device, dtype=dtype)
+        guided = cfg_scale > 1.0
+        z_raw = torch.cat([cog, self.z_embedder.uncondition.to(dtype).expand(n, 1, -1)]) if guided else cog
+        reps = 2 if guided else 1
+        t_all = torch.tensor([s.t for s in steps], device=device, dtype=torch.long)
+
+        def combine(eps: Tensor) -> Tensor:
+            if not guided:
+                return eps
+            eps_c, eps_u = eps.chunk(2)
+            return eps_u + cfg_scale * (eps_c - eps_u)
+
+        if not cache_condition:
+            state2, smask2 = state.repeat(reps, 1), state_mask.repeat(reps, 1)
+            amask2 = amask.repeat(reps, 1, 1)
+            keep = torch.zeros(n * reps, dtype=torch.bool, device=device)
+
+            def eps_naive(i: int, x: Tensor) -> Tensor:
+                x2 = x.repeat(reps, 1, 1)
+                return combine(
+                    self.predict_noise(x2, amask2, t_all[i], z_raw, state2, smask2, force_drop=keep)
+                )
+
+            return ddim_sample_loop(eps_naive, noise, steps) * amask
+
+        z_emb = self.z_embedder.linear(z_raw)  # [M, 1, H], M = reps·N
+        s_emb = self.embed_state(state, state_mask).repeat(reps, 1, 1)
+        c_all = z_emb[None, :, 0] + self.t_embedder(t_all)[:, None]  # [S, M, H]
+        block_mods = [block.modulation(c_all) for block in self.blocks]  # each [S, M, 6H]
+        final_mods = self.final_layer.modulation(c_all)  # [S, M, 2H]
+
+        def eps_cached(i: int, x: Tensor) -> Tensor:
+            x_emb = self.x_embedder(x, amask).repeat(reps, 1, 1)
+            return combine(self._denoise(x_emb, z_emb, s_emb, [m[i] for m in block_mods], final_mods[i]))
+
+        return ddim_sample_loop(eps_cached, noise, steps) * amask
+
+
+# ---------------------------------------------------------------------- official state dicts
+
+_BLOCK_KEY = re.compile(r"^blocks\.(\d+)\.")
+_LIST_LIMIT = 20
+
+
+def strip_official_prefix(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """Keys under ``act_model.net.`` without the prefix (others dropped) if any key has it, else a copy."""
+    if any(k.startswith(OFFICIAL_PREFIX) for k in state_dict):
+        n = len(OFFICIAL_PREFIX)
+        return {k[n:]: v for k, v in state_dict.items() if k.startswith(OFFICIAL_PREFIX)}
+    return dict(state_dict)
+
+
+def config_from_state_dict(sd: Mapping[str, Tensor], **overrides: Any) -> ActionExpertConfig:
+    """Infer the :class:`ActionExpertConfig` from the shapes of bare official DiT tensors.
+
+    ``overrides`` set the fields that shapes cannot tell (``qk_norm``, ``class_dropout_prob``).
+    """
+    needed = [
+        "positional_embedding",
+        "z_embedder.linear.weight",
+        "final_layer.linear.weight",
+        "state_embedder.projector.0.weight",
+        "blocks.0.attn.q_norm.weight",
+        "blocks.0.mlp.fc1.weight",
+    ]
+    missing = [k for k in needed if k not in sd]
+    if missing:
+        raise StateDictMismatchError(
+            f"not an official DiT state dict: missing {missing} (expected keys such as "
+            f"'{OFFICIAL_PREFIX}positional_embedding' or bare 'positional_embedding'); "
+            f"got {len(sd)} keys, e.g. {sorted(sd)[:5]}"
+        )
+    tokens, hidden = sd["positional_embedding"].shape
+    head_dim = sd["blocks.0.attn.q_norm.weight"].shape[0]
+    depth = 1 + max(int(m.group(1)) for k in sd if (m := _BLOCK_KEY.match(k)))
+    if hidden % head_dim:
+        raise StateDictMismatchError(f"hidden size {hidden} is not a multiple of the QK-norm size {head_dim}")
+    heads = hidden // head_dim
+    size = next((name for name, dims in PRESETS.items() if dims == (depth, hidden, heads)), "custom")
+    values: dict[str, Any] = {
+        "size": size,
+        "depth": depth,
+        "hidden_size": hidden,
+        "num_heads": heads,
+        "mlp_ratio": sd["blocks.0.mlp.fc1.weight"].shape[0] / hidden,
+        "token_size": sd["z_embedder.linear.weight"].shape[1],
+        "action_dim": sd["final_layer.linear.weight"].shape[0],
+        "state_dim": sd["state_embedder.projector.0.weight"].shape[1] // 2,
+        "chunk_size": tokens - 2,
+    }
+    allowed = {f.name for f in fields(ActionExpertConfig)}
+    unknown = set(overrides) - allowed
+    if unknown:
+        raise TypeError(f"unknown config fields {sorted(unknown)}")
+    return ActionExpertConfig(**{**values, **overrides})
+
+
+def _listing(keys: Sequence[str]) -> str:
+    shown = ", ".join(keys[:_LIST_LIMIT])
+    return shown + (f", … ({len(keys) - _LIST_LIMIT} more)" if len(keys) > _LIST_LIMIT else "")
+
+
+def check_state_dict(model: nn.Module, sd: Mapping[str, Tensor]) -> None:
+    """Raise :class:`StateDictMismatchError` unless ``sd`` has exactly ``model``'s keys and shapes."""
+    expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    missing = sorted(set(expected) - set(sd))
+    unexpected = sorted(set(sd) - set(expected))
+    mismatched = sorted(
+        f"{k}: checkpoint {list(sd[k].shape)} vs model {list(expected[k])}"
+        for k in set(expected) & set(sd)
+        if tuple(sd[k].shape) != expected[k]
+    )
+    problems = []
+    if missing:
+        problems.append(f"missing keys ({len(missing)}): {_listing(missing)}")
+    if unexpected:
+        problems.append(f"unexpected keys ({len(unexpected)}): {_listing(unexpected)}")
+    if mismatched:
+        problems.append(f"shape mismatches ({len(mismatched)}): {_listing(mismatched)}")
+    if problems:
+        size = getattr(getattr(model, "config", None), "size", "?")
+        raise StateDictMismatchError(f"official DiT state dict does not fit {size}: " + "; ".join(problems))

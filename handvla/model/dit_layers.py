@@ -1,0 +1,250 @@
+"""Building blocks of the VITRA DiT action expert (official spec §1.6).
+
+Sub-module and parameter names follow the official state-dict keys (spec §2.4), e.g.
+``x_embedder.projector.0``, ``t_embedder.mlp.2``, ``blocks.{i}.attn.q_norm.weight``; changing a name
+breaks strict loading of the released weights.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+QKNorm = Literal["variance", "rms"]
+"""QK-norm variant: ``"variance"`` = timm 0.9.10's fallback RmsNorm (the official one, default),
+``"rms"`` = the standard mean-of-squares RMSNorm (what apex's fused kernel computes)."""
+
+NORM_EPS = 1e-6
+FREQ_DIM = 256  # sinusoidal timestep features
+MAX_PERIOD = 10000.0
+
+
+def modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
+    """adaLN modulation ``x·(1 + scale) + shift``; x ``[N, L, H]``, shift/scale ``[N, H]``."""
+    return x * (1 + scale.unsqueeze(1)) + shift.unsqueeze(1)
+
+
+def causal_mask(length: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    """Additive ``[length, length]`` mask: 0 on and below the diagonal, −inf strictly above."""
+    return torch.full((length, length), float("-inf"), device=device, dtype=dtype).triu(1)
+
+
+class HeadRMSNorm(nn.Module):
+    """RMS normalisation over the last (head) dim with a learnable ``weight`` ``[dim]``.
+
+    ``variant="variance"`` computes ``x · rsqrt(var(x) + eps) · weight`` with the *unbiased, mean-centred*
+    variance (x itself is not centred), which is what timm 0.9.10's ``RmsNorm`` does without apex and
+    what the released VITRA weights were most likely trained with (on CPU the variance is computed
+    two-pass, which agrees with ``torch.var`` to 1–2 ulp). ``variant="rms"`` is the standard
+    ``x · rsqrt(mean(x²) + eps) · weight``.
+    """
+
+    def __init__(self, dim: int, eps: float = NORM_EPS, variant: QKNorm = "variance") -> None:
+        super().__init__()
+        if variant not in ("variance", "rms"):
+            raise ValueError(f"qk_norm variant must be 'variance' or 'rms', got {variant!r}")
+        self.dim = dim
+        self.eps = eps
+        self.variant = variant
+        self.weight = nn.Parameter(torch.ones(dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        """``[..., dim]`` → same shape."""
+        if self.variant == "rms":
+            return F.rms_norm(x, (self.dim,), self.weight, self.eps)
+        if x.device.type == "cpu":
+            # Same unbiased variance as torch.var (to float rounding), ~7x faster for 64-d rows on CPU.
+            centred = x - x.mean(dim=-1, keepdim=True)
+            var = (centred * centred).sum(dim=-1, keepdim=True) / (self.dim - 1)
+        else:
+            var = torch.var(x, dim=-1, keepdim=True)  # unbiased; one fused kernel on accelerators
+        return x * torch.rsqrt(var + self.eps) * self.weight
+
+    def extra_repr(self) -> str:
+        return f"{self.dim}, eps={self.eps}, variant={self.variant!r}"
+
+
+class CausalSelfAttention(nn.Module):
+    """Multi-head self-attention with per-head QK RMSNorm and a causal mask (the official ``MaskAttention``).
+
+    Parameters: ``qkv`` Linear(H, 3H) with bias (rows q, k, v, each heads × head_dim), ``q_norm``,
+    ``k_norm`` (over head_dim), ``proj`` Linear(H, H).
+    """
+
+    def __init__(self, hidden: int, num_heads: int, qk_norm: QKNorm = "variance") -> None:
+        super().__init__()
+        if hidden % num_heads:
+            raise ValueError(f"hidden size {hidden} is not divisible by {num_heads} heads")
+        self.num_heads = num_heads
+        self.head_dim = hidden // num_heads
+        self.qkv = nn.Linear(hidden, 3 * hidden, bias=True)
+        self.q_norm = HeadRMSNorm(self.head_dim, variant=qk_norm)
+        self.k_norm = HeadRMSNorm(self.head_dim, variant=qk_norm)
+        self.proj = nn.Linear(hidden, hidden)
+
+    def forward(self, x: Tensor, attn_mask: Tensor) -> Tensor:
+        """x ``[N, L, H]``, additive attn_mask ``[L, L]`` → ``[N, L, H]``."""
+        n, length, hidden = x.shape
+        qkv = self.qkv(x).reshape(n, length, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.unbind(0)  # each [N, heads, L, head_dim]
+        q, k = self.q_norm(q), self.k_norm(k)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
+        return self.proj(out.transpose(1, 2).reshape(n, length, hidden))
+
+
+class Mlp(nn.Module):
+    """``fc1`` → GELU(tanh) → ``fc2`` (timm ``Mlp`` naming, no dropout)."""
+
+    def __init__(self, hidden: int, mlp_hidden: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(hidden, mlp_hidden)
+        self.act = nn.GELU(approximate="tanh")
+        self.fc2 = nn.Linear(mlp_hidden, hidden)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """``[..., H]`` → ``[..., H]``."""
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class DiTBlock(nn.Module):
+    """adaLN-Zero transformer block; ``adaLN_modulation`` = SiLU → Linear(H, 6H).
+
+    The modulation chunks are, in order, shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp.
+    """
+
+    def __init__(self, hidden: int, num_heads: int, mlp_ratio: float = 4.0, qk_norm: QKNorm = "variance"):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(hidden, elementwise_affine=False, eps=NORM_EPS)
+        self.attn = CausalSelfAttention(hidden, num_heads, qk_norm)
+        self.norm2 = nn.LayerNorm(hidden, elementwise_affine=False, eps=NORM_EPS)
+        self.mlp = Mlp(hidden, int(hidden * mlp_ratio))
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden, 6 * hidden))
+
+    def modulation(self, c: Tensor) -> Tensor:
+        """Conditioning ``c`` ``[..., H]`` → the six modulation vectors ``[..., 6H]``."""
+        return self.adaLN_modulation(c)
+
+    def forward_modulated(self, x: Tensor, mod: Tensor, attn_mask: Tensor) -> Tensor:
+        """x ``[N, L, H]`` with precomputed ``mod`` ``[N, 6H]`` → ``[N, L, H]``."""
+        shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = mod.chunk(6, dim=-1)
+        x = x + gate_msa.unsqueeze(1) * self.attn(modulate(self.norm1(x), shift_msa, scale_msa), attn_mask)
+        return x + gate_mlp.unsqueeze(1) * self.mlp(modulate(self.norm2(x), shift_mlp, scale_mlp))
+
+    def forward(self, x: Tensor, c: Tensor, attn_mask: Tensor) -> Tensor:
+        """x ``[N, L, H]``, conditioning c ``[N, H]`` → ``[N, L, H]``."""
+        return self.forward_modulated(x, self.modulation(c), attn_mask)
+
+
+class FinalLayer(nn.Module):
+    """Non-affine LayerNorm, adaLN (shift, scale) from SiLU → Linear(H, 2H), then ``linear`` H → out."""
+
+    def __init__(self, hidden: int, out_dim: int) -> None:
+        super().__init__()
+        self.norm_final = nn.LayerNorm(hidden, elementwise_affine=False, eps=NORM_EPS)
+        self.linear = nn.Linear(hidden, out_dim)
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden, 2 * hidden))
+
+    def modulation(self, c: Tensor) -> Tensor:
+        """Conditioning ``c`` ``[..., H]`` → (shift, scale) concatenated ``[..., 2H]``."""
+        return self.adaLN_modulation(c)
+
+    def forward_modulated(self, x: Tensor, mod: Tensor) -> Tensor:
+        """x ``[N, L, H]``, ``mod`` ``[N, 2H]`` → ``[N, L, out]``."""
+        shift, scale = mod.chunk(2, dim=-1)
+        return self.linear(modulate(self.norm_final(x), shift, scale))
+
+    def forward(self, x: Tensor, c: Tensor) -> Tensor:
+        """x ``[N, L, H]``, c ``[N, H]`` → ``[N, L, out]``."""
+        return self.forward_modulated(x, self.modulation(c))
+
+
+class ActionEmbedder(nn.Module):
+    """``projector`` = Linear(2A, H) → GELU → Linear(H, H) on ``concat(x ⊙ mask, mask)``."""
+
+    def __init__(self, action_dim: int, hidden: int) -> None:
+        super().__init__()
+        self.projector = nn.Sequential(
+            nn.Linear(2 * action_dim, hidden), nn.GELU(), nn.Linear(hidden, hidden)
+        )
+
+    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
+        """x, mask ``[N, L, A]`` (mask float) → ``[N, L, H]``."""
+        return self.projector(torch.cat([x * mask, mask], dim=-1))
+
+
+class StateEmbedder(nn.Module):
+    """``projector`` = Linear(2S, 4H) → GELU → Linear(4H, H) → GELU → Linear(H, H) on
+    ``concat(state ⊙ mask, mask)``."""
+
+    def __init__(self, state_dim: int, hidden: int) -> None:
+        super().__init__()
+        self.projector = nn.Sequential(
+            nn.Linear(2 * state_dim, 4 * hidden),
+            nn.GELU(),
+            nn.Linear(4 * hidden, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, hidden),
+        )
+
+    def forward(self, state: Tensor, mask: Tensor) -> Tensor:
+        """state, mask ``[N, S]`` (mask float) → ``[N, 1, H]``."""
+        return self.projector(torch.cat([state * mask, mask], dim=-1)).unsqueeze(1)
+
+
+class TimestepEmbedder(nn.Module):
+    """Sinusoidal features (256: [cos, sin], frequencies exp(−ln(10⁴)·k/128)) → ``mlp`` Linear → SiLU →
+    Linear."""
+
+    def __init__(self, hidden: int, freq_dim: int = FREQ_DIM) -> None:
+        super().__init__()
+        self.freq_dim = freq_dim
+        self.mlp = nn.Sequential(nn.Linear(freq_dim, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
+
+    @staticmethod
+    def sinusoidal(t: Tensor, dim: int = FREQ_DIM) -> Tensor:
+        """Timesteps ``[N]`` (int or float) → float32 features ``[N, dim]`` = ``[cos(t·f), sin(t·f)]``."""
+        half = dim // 2
+        freqs = torch.exp(
+            -math.log(MAX_PERIOD) * torch.arange(half, dtype=torch.float32, device=t.device) / half
+        )
+        args = t.float()[:, None] * freqs[None]
+        emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+        if dim % 2:
+            emb = torch.cat([emb, torch.zeros_like(emb[:, :1])], dim=-1)
+        return emb
+
+    def forward(self, t: Tensor) -> Tensor:
+        """Timesteps ``[N]`` → ``[N, H]``."""
+        return self.mlp(self.sinusoidal(t, self.freq_dim).to(self.mlp[0].weight.dtype))
+
+
+class ConditionEmbedder(nn.Module):
+    """The official ``LabelEmbedder``: ``linear`` token_size → H on the cognition feature, with the learned
+    CFG null condition ``uncondition`` ``[1, token_size]`` substituted in raw feature space (before the
+    linear) for dropped rows."""
+
+    def __init__(self, token_size: int, hidden: int, dropout_prob: float = 0.1) -> None:
+        super().__init__()
+        self.dropout_prob = dropout_prob
+        self.linear = nn.Linear(token_size, hidden)
+        self.uncondition = nn.Parameter(torch.zeros(1, token_size))
+
+    def substitute(self, z: Tensor, drop: Tensor) -> Tensor:
+        """z ``[N, 1, T]``, bool ``drop`` ``[N]`` → z with dropped rows replaced by ``uncondition``."""
+        return torch.where(drop[:, None, None], self.uncondition.to(z.dtype)[None], z)
+
+    def forward(self, z: Tensor, force_drop: Tensor | None = None) -> Tensor:
+        """z ``[N, 1, T]`` → ``[N, 1, H]``.
+
+        ``force_drop`` (bool ``[N]``) selects the rows to replace; without it, rows are dropped with
+        probability ``dropout_prob`` in train mode only.
+        """
+        if force_drop is None and self.training and self.dropout_prob > 0:
+            force_drop = torch.rand(z.shape[0], device=z.device) < self.dropout_prob
+        if force_drop is not None:
+            z = self.substitute(z, force_drop.to(device=z.device, dtype=torch.bool))
+        return self.linear(z)
