@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+import torch
 from torch.utils.data import DataLoader
 
 from handvla.actions.embodiments import XHAND
@@ -110,3 +111,30 @@ def test_robot_dataset_maps_xhand_to_the_human_layout(tmp_path):
     assert not item["actions"][~item["action_masks"]].any()
     with pytest.raises(ValueError, match="robot data, not human"):
         HumanFrameDataset(None, stats)
+
+
+def test_collation_to_model_batches(tmp_path):
+    from handvla.data.collate import VLACollator
+    from handvla.model.tiny_backbone import TinyPaliGemmaSpec, build_tiny_backbone_dir
+
+    _, processor = build_tiny_backbone_dir(tmp_path / "backbone", TinyPaliGemmaSpec(), with_weights=False)
+    _dataset_with_videos(tmp_path / "d")
+    (source,) = open_sources(tmp_path / "d")
+    ds = HumanFrameDataset(source, _stats(source), augment=AugmentConfig())
+    collate = VLACollator(processor)
+    loader = DataLoader(ds, batch_size=3, num_workers=2, collate_fn=collate, multiprocessing_context="spawn")
+    batch = next(iter(loader))
+    size = TinyPaliGemmaSpec().image_size
+    assert batch["pixel_values"].shape == (3, 3, size, size)
+    assert batch["input_ids"].shape[0] == 3 and batch["attention_mask"].dtype == torch.bool
+    assert batch["actions"].shape == (3, 16, 192) and batch["action_masks"].dtype == torch.bool
+    assert batch["current_state"].shape == (3, 212) and batch["fov"].shape == (3, 2)
+    assert batch["dataset_names"] == ["gen"] * 3
+    # right padding: every row starts with the image tokens, padding only at the end
+    ids, mask = batch["input_ids"], batch["attention_mask"]
+    assert (ids[:, 0] == processor.tokenizer.convert_tokens_to_ids("<image>")).all()
+    lengths = mask.sum(1)
+    for row, n in zip(mask, lengths, strict=True):
+        assert row[:n].all() and not row[n:].any()
+    with pytest.raises(ValueError, match="no image"):
+        VLACollator(processor)([{"instruction": "x"}])

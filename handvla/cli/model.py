@@ -1,0 +1,51 @@
+"""`handvla model ...`: create, import and inspect VLA model directories."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from handvla.cli.common import clean_errors
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, help="VLA model directories.")
+
+
+@app.command("init")
+def model_init(
+    config: Annotated[str, typer.Option(help="A shipped configuration: tiny or vitra-3b.")],
+    out: Annotated[Path, typer.Option(help="The model directory to write.")],
+    backbone: Annotated[
+        Path | None,
+        typer.Option(help="vitra-3b only: a local PaliGemma-2-3B-224 directory (config, tokenizer)."),
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Initialisation seed.")] = 0,
+) -> None:
+    """Write a randomly initialised model (with identity normalisation statistics)."""
+    from handvla.model.checkpoints import init_model
+
+    with clean_errors():
+        path = init_model(config, out, backbone, seed)
+    typer.echo(f"wrote {path} ({config}, random weights)")
+
+
+@app.command("import-official")
+def model_import_official(
+    source: Annotated[
+        Path, typer.Argument(help="An official release directory (configs/, checkpoints/*.pt).")
+    ],
+    out: Annotated[Path, typer.Option(help="The model directory to write.")],
+    backbone: Annotated[
+        Path | None,
+        typer.Option(
+            help="A local copy of the PaliGemma-2 repository the release names (config, tokenizer)."
+        ),
+    ] = None,
+) -> None:
+    """Convert the official VITRA-VLA-3B release into a self-contained model directory."""
+    from handvla.model.checkpoints import import_official
+
+    with clean_errors():
+        path = import_official(source, out, backbone)
+    typer.echo(f"wrote {path}")

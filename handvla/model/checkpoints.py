@@ -1,0 +1,247 @@
+"""Model directories: ours (save / load), the official VITRA-VLA-3B release (import), and the
+shipped configurations for new models.
+
+Our layout::
+
+    MODEL_DIR/
+      config.json         {"format": "handvla-vla", "format_version": 1, "model": VLAConfig}
+      model.safetensors   every weight (transformers-5 key layout for the backbone)
+      statistics.json     normalisation statistics (official JSON layout)
+      processor/          tokenizer + image processor (PaliGemmaProcessor.save_pretrained)
+
+The official release has ``configs/config.json``, ``checkpoints/*.pt`` (a plain state dict in the
+transformers-4.47 key layout) and ``statistics/dataset_statistics.json``, and no backbone config,
+tokenizer or image processor (those come from the PaliGemma-2 repository its config names).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_model
+from torch import Tensor
+from transformers import PaliGemmaConfig
+
+from handvla.actions.normalization import Statistics
+from handvla.model.action_expert import (
+    PRESETS,
+    ActionExpertConfig,
+    config_from_state_dict,
+    strip_official_prefix,
+)
+from handvla.model.key_layout import paligemma_447_to_v5
+from handvla.model.tiny_backbone import TinyPaliGemmaSpec, build_tiny_backbone_dir, load_processor
+from handvla.model.vla import VLA, VLAConfig
+
+FORMAT = "handvla-vla"
+FORMAT_VERSION = 1
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+STATISTICS_FILE = "statistics.json"
+PROCESSOR_DIR = "processor"
+TIED_KEY = "backbone.lm_head.weight"
+EMBED_KEY = "backbone.model.language_model.embed_tokens.weight"
+
+
+class CheckpointError(ValueError):
+    """A model directory or checkpoint that does not fit; the message names the path."""
+
+
+def _diff(expected: Mapping[str, Tensor], given: Mapping[str, Tensor], limit: int = 15) -> str:
+    missing = sorted(set(expected) - set(given))
+    unexpected = sorted(set(given) - set(expected))
+    shapes = [
+        f"{k}: checkpoint {tuple(given[k].shape)} vs model {tuple(expected[k].shape)}"
+        for k in sorted(set(expected) & set(given))
+        if tuple(given[k].shape) != tuple(expected[k].shape)
+    ]
+    parts = []
+    for title, rows in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", shapes)):
+        if rows:
+            shown = "\n    ".join(rows[:limit]) + (
+                f"\n    ... and {len(rows) - limit} more" if len(rows) > limit else ""
+            )
+            parts.append(f"  {title} ({len(rows)}):\n    {shown}")
+    return "\n".join(parts)
+
+
+def load_weights_strict(model: VLA, state_dict: Mapping[str, Tensor], source: str | Path) -> None:
+    """Load every weight of ``model`` from ``state_dict`` or raise with a readable key diff."""
+    state_dict = dict(state_dict)
+    for key, twin in ((TIED_KEY, EMBED_KEY), (EMBED_KEY, TIED_KEY)):  # tied: files may hold one name
+        if key not in state_dict and twin in state_dict:
+            state_dict[key] = state_dict[twin]
+    expected = model.state_dict()
+    problems = _diff(expected, state_dict)
+    if problems:
+        raise CheckpointError(f"{source}: the weights do not fit the model:\n{problems}")
+    model.load_state_dict(state_dict, strict=True)
+
+
+def save_pretrained(model: VLA, directory: str | Path, statistics: Statistics | None = None) -> Path:
+    """Write ``model`` (and its statistics) as a self-contained model directory (atomically)."""
+    directory = Path(directory)
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}."))
+    try:
+        meta = {"format": FORMAT, "format_version": FORMAT_VERSION, "model": model.config.to_dict()}
+        (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=1))
+        save_model(model, str(tmp / WEIGHTS_FILE))
+        if statistics is not None:
+            statistics.save(tmp / STATISTICS_FILE)
+        if model.processor is not None:
+            model.processor.save_pretrained(str(tmp / PROCESSOR_DIR))
+        if directory.exists():
+            shutil.rmtree(directory)
+        tmp.rename(directory)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return directory
+
+
+def read_config(directory: str | Path) -> VLAConfig:
+    path = Path(directory) / CONFIG_FILE
+    try:
+        meta = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"{directory}: not a model directory (no {CONFIG_FILE})") from None
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{path}: not valid JSON ({exc})") from None
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a handvla model config (format {meta.get('format')!r})")
+    if meta.get("format_version", 0) > FORMAT_VERSION:
+        raise CheckpointError(f"{path}: format version {meta['format_version']} is newer than this handvla")
+    try:
+        return VLAConfig.from_dict(meta["model"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: bad model config ({exc})") from None
+
+
+def from_pretrained(directory: str | Path) -> tuple[VLA, Statistics | None]:
+    """Load a model directory: ``(model in eval mode, statistics or None)``."""
+    directory = Path(directory)
+    config = read_config(directory)
+    processor = load_processor(directory / PROCESSOR_DIR) if (directory / PROCESSOR_DIR).is_dir() else None
+    model = VLA.from_config(config, processor)
+    weights = directory / WEIGHTS_FILE
+    if not weights.is_file():
+        raise CheckpointError(f"{directory}: no {WEIGHTS_FILE}")
+    load_weights_strict(model, load_file(str(weights)), weights)
+    stats_path = directory / STATISTICS_FILE
+    statistics = Statistics.load(stats_path) if stats_path.is_file() else None
+    return model.eval(), statistics
+
+
+def identity_statistics(kind: str = "human") -> Statistics:
+    """Mean 0, std 1 statistics (for a freshly initialised model that has seen no data)."""
+    state, action = (122, 102) if kind == "human" else (36, 36)
+    return Statistics(
+        np.zeros(state), np.ones(state), np.zeros(action), np.ones(action), dataset_name="identity"
+    )
+
+
+SHIPPED_CONFIGS = ("tiny", "vitra-3b")
+
+
+def init_model(name: str, out: str | Path, backbone_dir: str | Path | None = None, seed: int = 0) -> Path:
+    """Write a randomly initialised model of a shipped configuration to ``out``.
+
+    ``tiny``: a small PaliGemma-2 with its own SentencePiece tokenizer and a 2-layer DiT (CPU tests and
+    demos). ``vitra-3b``: the official sizes (PaliGemma-2-3B-224 from the local directory
+    ``backbone_dir`` holding its config, tokenizer and preprocessor files; DiT-B).
+    """
+    if name == "tiny":
+        with tempfile.TemporaryDirectory() as tmp:
+            backbone_config, processor = build_tiny_backbone_dir(
+                tmp, TinyPaliGemmaSpec(), seed, with_weights=False
+            )
+        hidden = backbone_config.text_config.hidden_size
+        expert = ActionExpertConfig(size="custom", depth=2, hidden_size=64, num_heads=4, token_size=hidden)
+    elif name == "vitra-3b":
+        if backbone_dir is None:
+            raise CheckpointError(
+                "the vitra-3b config needs --backbone: a local PaliGemma-2-3B-224 directory"
+            )
+        backbone_config, processor = _local_backbone(backbone_dir)
+        expert = ActionExpertConfig(size="DiT-B", token_size=backbone_config.text_config.hidden_size)
+    else:
+        raise CheckpointError(f"unknown model config {name!r}; shipped: {', '.join(SHIPPED_CONFIGS)}")
+    config = VLAConfig(backbone=backbone_config.to_dict(), action_expert=expert)
+    model = VLA.from_config(config, processor, seed=seed)
+    return save_pretrained(model, out, identity_statistics())
+
+
+def _local_backbone(directory: str | Path) -> tuple[PaliGemmaConfig, Any]:
+    directory = Path(directory)
+    if not (directory / "config.json").is_file():
+        raise CheckpointError(
+            f"{directory}: not a PaliGemma-2 directory (needs config.json, the tokenizer files and "
+            "preprocessor_config.json of e.g. google/paligemma2-3b-mix-224; its weights are not needed)"
+        )
+    try:
+        return PaliGemmaConfig.from_pretrained(str(directory)), load_processor(directory)
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"{directory}: cannot read the backbone config or processor ({exc})") from None
+
+
+def import_official(source: str | Path, out: str | Path, backbone_dir: str | Path | None = None) -> Path:
+    """Convert an official release directory into a self-contained model directory ``out``."""
+    source = Path(source)
+    config_path = source / "configs" / "config.json"
+    try:
+        official = json.loads(config_path.read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"{source}: not an official release (no configs/config.json)") from None
+    checkpoints = sorted((source / "checkpoints").glob("*.pt")) or sorted(source.glob("*.pt"))
+    if not checkpoints:
+        raise CheckpointError(f"{source}: no checkpoints/*.pt")
+    if backbone_dir is None:
+        named = official.get("vlm", {}).get("pretrained_model_name_or_path", "")
+        if not Path(named).is_dir():
+            raise CheckpointError(
+                f"{source}: its backbone files come from {named!r}, which is not a local directory; "
+                "pass --backbone DIR (a local copy of that repository's config, tokenizer and preprocessor)"
+            )
+        backbone_dir = named
+    backbone_config, processor = _local_backbone(backbone_dir)
+    try:
+        state_dict = torch.load(checkpoints[0], map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise CheckpointError(f"{checkpoints[0]}: cannot be read as a plain state dict ({exc})") from None
+    if not isinstance(state_dict, Mapping) or not all(isinstance(v, Tensor) for v in state_dict.values()):
+        raise CheckpointError(f"{checkpoints[0]}: expected a plain state dict of tensors")
+    try:
+        expert = config_from_state_dict(strip_official_prefix(state_dict))
+    except ValueError as exc:
+        raise CheckpointError(f"{checkpoints[0]}: {exc}") from None
+    model_type = official.get("action_model", {}).get("model_type")
+    if model_type in PRESETS and PRESETS[model_type] != (expert.depth, expert.hidden_size, expert.num_heads):
+        raise CheckpointError(f"{checkpoints[0]}: the DiT tensors do not have the sizes of {model_type}")
+    if official.get("fwd_pred_next_n", 16) != expert.chunk_size:
+        raise CheckpointError(f"{config_path}: fwd_pred_next_n {official['fwd_pred_next_n']} is not 16")
+    config = VLAConfig(
+        backbone=backbone_config.to_dict(),
+        action_expert=expert,
+        loss_type=official.get("loss_type", "human"),
+        repeated_diffusion_steps=int(official.get("repeated_diffusion_steps", 8)),
+        cognition_token_id=int(official.get("cognition_token_id", 10)),
+    )
+    try:
+        state_dict = paligemma_447_to_v5(dict(state_dict), prefix="backbone.")
+    except (KeyError, ValueError) as exc:
+        raise CheckpointError(
+            f"{checkpoints[0]}: backbone keys do not follow the 4.47 layout ({exc})"
+        ) from None
+    model = VLA.from_config(config, processor)
+    load_weights_strict(model, state_dict, checkpoints[0])
+    stats_path = source / "statistics" / "dataset_statistics.json"
+    statistics = Statistics.load(stats_path) if stats_path.is_file() else None
+    return save_pretrained(model, out, statistics)

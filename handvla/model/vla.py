@@ -1,0 +1,251 @@
+"""The VITRA VLA: PaliGemma-2 backbone + FoV token + cognition token + DiT action expert.
+
+Module names follow the official checkpoint (``backbone.*`` in the transformers-5 layout,
+``act_model.net.*``, ``fov_encoder.*``, ``cognition_token``), so our state dict and the released
+one differ only by the backbone key remapping of `handvla.model.key_layout`.
+
+``predict_action`` mirrors the official low-level call: one image, one instruction, normalised and
+padded state / masks, FoV in radians; one VLM pass; ``sample_times`` chunks drawn with DDIM + CFG;
+returns normalised chunks ``[k, 16, 192]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from PIL import Image
+from torch import Tensor, nn
+from transformers import PaliGemmaConfig, PaliGemmaProcessor
+
+from handvla.actions.instruction import parse_instruction
+from handvla.actions.layout import CHUNK, UNIFIED_ACTION_DIM, UNIFIED_STATE_DIM
+from handvla.model.action_expert import ActionExpert, ActionExpertConfig
+from handvla.model.backbone import (
+    COGNITION_TOKEN_ID,
+    FovEncoder,
+    VLMBackbone,
+    encode_cognition,
+    init_cognition_token,
+)
+from handvla.model.vlm_inputs import collate_vlm, process_sample
+
+OFFICIAL_IMAGE_SHORT_SIDE = 224
+
+
+@dataclass
+class VLAConfig:
+    """Everything needed to rebuild a VLA (stored as ``config.json`` with the weights).
+
+    ``backbone`` is the PaliGemma config as a dict; ``loss_type`` ``"human"`` or ``"robot"``
+    (loss weights); ``repeated_diffusion_steps`` DiT copies per VLM pass in training (8 pretrain, 2
+    finetune); ``embodiment`` the robot hand the model was fine-tuned for (None for human data).
+    """
+
+    backbone: dict[str, Any]
+    action_expert: ActionExpertConfig = field(default_factory=ActionExpertConfig)
+    loss_type: Literal["human", "robot"] = "human"
+    repeated_diffusion_steps: int = 8
+    cognition_token_id: int = COGNITION_TOKEN_ID
+    embodiment: str | None = None
+
+    def backbone_config(self) -> PaliGemmaConfig:
+        return PaliGemmaConfig.from_dict(self.backbone)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["action_expert"] = dataclasses.asdict(self.action_expert)
+        return out
+
+    @classmethod
+    def from_dict(cls, raw: dict[str, Any]) -> VLAConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(raw) - known
+        if unknown:
+            raise ValueError(f"unknown VLA config keys {sorted(unknown)}")
+        raw = dict(raw)
+        raw["action_expert"] = ActionExpertConfig(**raw.get("action_expert", {}))
+        return cls(**raw)
+
+
+class DiffusionHead(nn.Module):
+    """Holds the action expert as ``net`` (official ``act_model.net``)."""
+
+    def __init__(self, net: ActionExpert):
+        super().__init__()
+        self.net = net
+
+
+def resize_short_side(image: Image.Image, target: int = OFFICIAL_IMAGE_SHORT_SIDE) -> Image.Image:
+    """Resize so the short side is ``target`` px, keeping the aspect (Lanczos; official inference)."""
+    w, h = image.size
+    scale = target / min(w, h)
+    return image.resize((max(1, round(w * scale)), max(1, round(h * scale))), Image.LANCZOS)
+
+
+class VLA(nn.Module):
+    """The whole model. ``processor`` (tokenizer + image processor) is a plain attribute."""
+
+    def __init__(self, config: VLAConfig, backbone: VLMBackbone, processor: PaliGemmaProcessor | None = None):
+        super().__init__()
+        hidden = backbone.hidden_size
+        if config.action_expert.token_size != hidden:
+            raise ValueError(
+                f"action_expert.token_size {config.action_expert.token_size} must equal the backbone "
+                f"hidden size {hidden}"
+            )
+        self.config = config
+        self.backbone = backbone
+        self.act_model = DiffusionHead(ActionExpert(config.action_expert))
+        self.fov_encoder = FovEncoder(hidden)
+        self.cognition_token = init_cognition_token(backbone, config.cognition_token_id)
+        self.processor = processor
+
+    @classmethod
+    def from_config(
+        cls, config: VLAConfig, processor: PaliGemmaProcessor | None = None, seed: int = 0
+    ) -> VLA:
+        """A randomly initialised model (seeded, the global RNG untouched)."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            backbone = VLMBackbone.from_config(config.backbone_config())
+            model = cls(config, backbone, processor)
+        return model.eval()
+
+    @property
+    def action_expert(self) -> ActionExpert:
+        return self.act_model.net
+
+    @property
+    def device(self) -> torch.device:
+        return self.cognition_token.device
+
+    def cognition(
+        self, pixel_values: Tensor, input_ids: Tensor, attention_mask: Tensor | None, fov: Tensor
+    ) -> Tensor:
+        """One VLM pass: ``[B, 3, S, S]``, ``[B, L]``, ``[B, L]``, ``[B, 2]`` rad -> ``[B, H]``."""
+        return encode_cognition(
+            self.backbone,
+            self.fov_encoder,
+            self.cognition_token,
+            pixel_values,
+            input_ids,
+            attention_mask,
+            fov,
+        )
+
+    def forward(
+        self, batch: dict[str, Tensor], generator: torch.Generator | None = None
+    ) -> tuple[Tensor, dict]:
+        """Training loss of a collated batch: one VLM pass, ``repeated_diffusion_steps`` DiT copies."""
+        cognition = self.cognition(
+            batch["pixel_values"], batch["input_ids"], batch["attention_mask"], batch["fov"]
+        )
+        cognition = cognition.to(next(self.action_expert.parameters()).dtype)
+        return self.action_expert.loss(
+            cognition,
+            batch["actions"],
+            batch["action_masks"],
+            batch["current_state"],
+            batch["current_state_mask"],
+            components=self.config.loss_type,
+            repeats=self.config.repeated_diffusion_steps,
+            generator=generator,
+        )
+
+    def encode_observation(self, image: np.ndarray | Image.Image, instruction: str) -> dict[str, Tensor]:
+        """Processor inputs of one observation (short side resized to 224 first, as the official)."""
+        if self.processor is None:
+            raise ValueError("this model has no processor (tokenizer + image processor)")
+        if isinstance(image, np.ndarray):
+            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+                raise ValueError(
+                    f"image must be an (H, W, 3) uint8 RGB array, got {image.dtype} {image.shape}"
+                )
+            image = Image.fromarray(np.ascontiguousarray(image))
+        batch = collate_vlm(
+            [process_sample(self.processor, resize_short_side(image.convert("RGB")), instruction)]
+        )
+        return {k: v.to(self.device) for k, v in batch.items()}
+
+    @torch.no_grad()
+    def predict_action(
+        self,
+        image: np.ndarray | Image.Image,
+        instruction: str,
+        state: np.ndarray,
+        state_mask: np.ndarray,
+        action_mask: np.ndarray,
+        fov: np.ndarray,
+        num_ddim_steps: int = 10,
+        cfg_scale: float = 5.0,
+        sample_times: int = 1,
+        noise: np.ndarray | Tensor | None = None,
+        seed: int | None = None,
+    ) -> np.ndarray:
+        """Normalised action chunks ``[sample_times, 16, 192]`` (masked entries 0) for one observation.
+
+        ``state`` / ``state_mask`` ``[212]`` (normalised, padded), ``action_mask`` ``[16, 192]``,
+        ``fov`` ``[2]`` radians (horizontal, vertical), ``noise`` optional initial DDIM noise
+        ``[sample_times, 16, 192]``.
+        """
+        parse_instruction(instruction)
+        state = _vector(state, (UNIFIED_STATE_DIM,), "state", np.float32)
+        state_mask = _vector(state_mask, (UNIFIED_STATE_DIM,), "state_mask", bool)
+        action_mask = _vector(action_mask, (CHUNK, UNIFIED_ACTION_DIM), "action_mask", bool)
+        fov = _vector(fov, (2,), "fov", np.float32)
+        if not np.all((fov > 0.05) & (fov < np.pi)):
+            raise ValueError(
+                f"fov must be (horizontal, vertical) in radians within (0, π), got {fov} (degrees?)"
+            )
+        if sample_times < 1:
+            raise ValueError(f"sample_times must be >= 1, got {sample_times}")
+        inputs = self.encode_observation(image, instruction)
+        device = self.device
+        fov_t = torch.as_tensor(fov, device=device)[None]
+        cognition = self.cognition(
+            inputs["pixel_values"], inputs["input_ids"], inputs["attention_mask"], fov_t
+        )
+        dtype = next(self.action_expert.parameters()).dtype
+        k = sample_times
+
+        def tile(x: np.ndarray, dt: torch.dtype) -> Tensor:
+            t = torch.as_tensor(x, device=device).to(dt)
+            return t.unsqueeze(0).expand(k, *t.shape).contiguous()
+
+        generator = None
+        if seed is not None:
+            generator = torch.Generator(device=device).manual_seed(int(seed))
+        if noise is not None:
+            noise = torch.as_tensor(noise, device=device, dtype=dtype)
+            if noise.shape != (k, CHUNK, UNIFIED_ACTION_DIM):
+                raise ValueError(
+                    f"noise must be [{k}, {CHUNK}, {UNIFIED_ACTION_DIM}], got {list(noise.shape)}"
+                )
+        chunks = self.action_expert.sample(
+            cognition.to(dtype).expand(k, -1),
+            tile(state, dtype),
+            tile(state_mask, dtype),
+            tile(action_mask, dtype),
+            num_steps=num_ddim_steps,
+            cfg_scale=cfg_scale,
+            noise=noise,
+            generator=generator,
+        )
+        return chunks.float().cpu().numpy()
+
+
+def _vector(x: Any, shape: tuple[int, ...], name: str, dtype: Any) -> np.ndarray:
+    x = np.asarray(x)
+    if x.shape != shape:
+        raise ValueError(f"{name} must have shape {list(shape)}, got {list(x.shape)}")
+    if dtype is bool:
+        if x.dtype != bool and not np.isin(x, (0, 1)).all():
+            raise ValueError(f"{name} must be boolean (or 0/1)")
+        return x.astype(bool)
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"{name} has non-finite values")
+    return x.astype(dtype)

@@ -1,0 +1,210 @@
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from handvla.model.checkpoints import (
+    CheckpointError,
+    from_pretrained,
+    identity_statistics,
+    import_official,
+    init_model,
+    save_pretrained,
+)
+from handvla.model.key_layout import paligemma_v5_to_447
+
+INSTRUCTION = "Left hand: None. Right hand: Pick up the cup."
+
+
+@pytest.fixture(scope="module")
+def tiny_dir(tmp_path_factory):
+    torch.set_num_threads(1)
+    return init_model("tiny", tmp_path_factory.mktemp("m") / "tiny")
+
+
+@pytest.fixture(scope="module")
+def tiny(tiny_dir):
+    return from_pretrained(tiny_dir)[0]
+
+
+def _inputs(seed=0):
+    rng = np.random.default_rng(seed)
+    image = rng.integers(0, 255, (368, 480, 3), dtype=np.uint8)
+    state = rng.normal(size=212).astype(np.float32)
+    state_mask = np.zeros(212, bool)
+    state_mask[51:102] = True
+    state[~state_mask] = 0
+    action_mask = np.zeros((16, 192), bool)
+    action_mask[:, 51:102] = True
+    return image, state, state_mask, action_mask, np.array([1.2, 1.0], np.float32)
+
+
+def test_predict_action_shapes_masks_and_seeds(tiny):
+    image, state, state_mask, action_mask, fov = _inputs()
+    a = tiny.predict_action(image, INSTRUCTION, state, state_mask, action_mask, fov, sample_times=3, seed=1)
+    b = tiny.predict_action(image, INSTRUCTION, state, state_mask, action_mask, fov, sample_times=3, seed=1)
+    assert a.shape == (3, 16, 192) and a.dtype == np.float32
+    np.testing.assert_array_equal(a, b)
+    assert not a[:, ~action_mask].any() and np.abs(a[:, action_mask]).sum() > 0
+    assert not np.allclose(a[0], a[1])  # independent samples
+    noise = torch.randn(3, 16, 192, generator=torch.Generator().manual_seed(1))
+    c = tiny.predict_action(
+        image, INSTRUCTION, state, state_mask, action_mask, fov, sample_times=3, noise=noise
+    )
+    d = tiny.predict_action(
+        image, INSTRUCTION, state, state_mask, action_mask, fov, sample_times=3, noise=noise
+    )
+    np.testing.assert_array_equal(c, d)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"instruction": "pick up the cup"}, "Left hand"),
+        ({"fov": np.array([70.0, 50.0])}, "radians"),
+        ({"state": np.zeros(122)}, "state must have shape"),
+        ({"action_mask": np.ones((16, 102), bool)}, "action_mask must have shape"),
+        ({"image": np.zeros((10, 10), np.uint8)}, "uint8 RGB"),
+        ({"sample_times": 0}, "sample_times"),
+    ],
+)
+def test_predict_action_input_errors(tiny, change, message):
+    image, state, state_mask, action_mask, fov = _inputs()
+    args = {"image": image, "instruction": INSTRUCTION, "state": state, "state_mask": state_mask,
+            "action_mask": action_mask, "fov": fov} | change  # fmt: skip
+    with pytest.raises(ValueError, match=message):
+        tiny.predict_action(**args)
+
+
+def test_save_load_round_trip_is_exact(tiny, tmp_path):
+    image, state, state_mask, action_mask, fov = _inputs(2)
+    path = save_pretrained(tiny, tmp_path / "copy", identity_statistics())
+    assert {p.name for p in path.iterdir()} == {
+        "config.json",
+        "model.safetensors",
+        "statistics.json",
+        "processor",
+    }
+    loaded, stats = from_pretrained(path)
+    assert stats.kind == "human"
+    a = tiny.predict_action(image, INSTRUCTION, state, state_mask, action_mask, fov, seed=3)
+    b = loaded.predict_action(image, INSTRUCTION, state, state_mask, action_mask, fov, seed=3)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_training_forward_backward(tiny):
+    import copy
+
+    from handvla.model.vlm_inputs import collate_vlm, process_sample
+
+    model = copy.deepcopy(tiny).train()
+    with torch.no_grad():  # past adaLN-Zero's first step, gradients reach the backbone
+        for block in model.action_expert.blocks:
+            block.adaLN_modulation[1].weight.normal_(0, 0.02)
+        model.action_expert.final_layer.linear.weight.normal_(0, 0.02)
+    image, state, state_mask, action_mask, fov = _inputs()
+    vlm = collate_vlm([process_sample(model.processor, image, INSTRUCTION)] * 2)
+    batch = vlm | {
+        "fov": torch.tensor(np.stack([fov, fov])),
+        "actions": torch.randn(2, 16, 192) * torch.tensor(action_mask),
+        "action_masks": torch.tensor(np.stack([action_mask] * 2)),
+        "current_state": torch.tensor(np.stack([state] * 2)),
+        "current_state_mask": torch.tensor(np.stack([state_mask] * 2)),
+    }
+    loss, components = model(batch, generator=torch.Generator().manual_seed(0))
+    loss.backward()
+    assert torch.isfinite(loss) and loss.item() > 0
+    assert set(components) >= {"right_hand_6d", "right_hand_joints"}
+    assert model.fov_encoder.projector[0].weight.grad.abs().sum() > 0  # through the VLM pass
+    assert model.cognition_token.grad.abs().sum() > 0
+    assert model.backbone.model.language_model.layers[0].mlp.up_proj.weight.grad.abs().sum() > 0
+
+
+def _official_release(model, root):
+    """Write ``model`` in the official release layout (4.47 keys, plain .pt, configs/, statistics/)."""
+    (root / "configs").mkdir(parents=True)
+    (root / "checkpoints").mkdir()
+    (root / "statistics").mkdir()
+    state_dict = paligemma_v5_to_447(dict(model.state_dict()), prefix="backbone.")
+    torch.save(state_dict, root / "checkpoints" / "vitra-vla-3b.pt")
+    config = {
+        "vla_name": "VITRA_Paligemma",
+        "fwd_pred_next_n": 16,
+        "repeated_diffusion_steps": 8,
+        "loss_type": "human",
+        "action_model": {"model_type": "tiny", "token_size": 64, "action_dim": 192},
+        "vlm": {"pretrained_model_name_or_path": "google/paligemma2-3b-mix-224"},
+    }
+    (root / "configs" / "config.json").write_text(json.dumps(config))
+    identity_statistics().save(root / "statistics" / "dataset_statistics.json")
+    backbone = root.parent / "paligemma"
+    model.backbone.config.save_pretrained(str(backbone))
+    model.processor.save_pretrained(str(backbone))
+    return backbone
+
+
+def test_official_layout_checkpoint_imports_and_matches(tiny, tmp_path):
+    backbone = _official_release(tiny, tmp_path / "release")
+    keys = torch.load(tmp_path / "release/checkpoints/vitra-vla-3b.pt", weights_only=True)
+    assert "backbone.vision_tower.vision_model.embeddings.patch_embedding.weight" in keys
+    assert "backbone.language_model.lm_head.weight" in keys and "act_model.net.z_embedder.uncondition" in keys
+    with pytest.raises(CheckpointError, match="pass --backbone"):
+        import_official(tmp_path / "release", tmp_path / "imported")
+    out = import_official(tmp_path / "release", tmp_path / "imported", backbone_dir=backbone)
+    imported, stats = from_pretrained(out)
+    assert stats is not None
+    image, state, state_mask, action_mask, fov = _inputs(4)
+    noise = torch.randn(2, 16, 192, generator=torch.Generator().manual_seed(0))
+    a = tiny.predict_action(
+        image, INSTRUCTION, state, state_mask, action_mask, fov, sample_times=2, noise=noise
+    )
+    b = imported.predict_action(
+        image, INSTRUCTION, state, state_mask, action_mask, fov, sample_times=2, noise=noise
+    )
+    np.testing.assert_array_equal(a, b)
+
+
+def test_import_refuses_bad_checkpoints(tiny, tmp_path):
+    backbone = _official_release(tiny, tmp_path / "release")
+    pt = tmp_path / "release/checkpoints/vitra-vla-3b.pt"
+    state_dict = torch.load(pt, weights_only=True)
+    del state_dict["act_model.net.blocks.1.mlp.fc2.bias"]
+    state_dict["act_model.net.extra"] = torch.zeros(1)
+    torch.save(state_dict, pt)
+    with pytest.raises(
+        CheckpointError, match=r"missing \(1\)[\s\S]*blocks.1.mlp.fc2.bias[\s\S]*unexpected \(1\)"
+    ):
+        import_official(tmp_path / "release", tmp_path / "out", backbone_dir=backbone)
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, (f"touch {tmp_path / 'pwned'}",))
+
+    torch.save({"x": Evil()}, pt)
+    with pytest.raises(CheckpointError, match="plain state dict"):
+        import_official(tmp_path / "release", tmp_path / "out", backbone_dir=backbone)
+    assert not (tmp_path / "pwned").exists()
+
+
+def test_from_pretrained_errors(tmp_path):
+    with pytest.raises(CheckpointError, match="not a model directory"):
+        from_pretrained(tmp_path)
+    with pytest.raises(CheckpointError, match="unknown model config"):
+        init_model("huge", tmp_path / "x")
+    with pytest.raises(CheckpointError, match="needs --backbone"):
+        init_model("vitra-3b", tmp_path / "x")
+
+
+def test_model_cli(tmp_path):
+    from typer.testing import CliRunner
+
+    from handvla.cli import app
+
+    runner = CliRunner()
+    result = runner.invoke(app, ["model", "init", "--config", "tiny", "--out", str(tmp_path / "m")])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "m" / "model.safetensors").is_file()
+    result = runner.invoke(app, ["model", "import-official", str(tmp_path), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2 and "not an official release" in result.output
