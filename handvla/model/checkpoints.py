@@ -130,7 +130,7 @@ def from_pretrained(directory: str | Path) -> tuple[VLA, Statistics | None]:
     directory = Path(directory)
     config = read_config(directory)
     processor = load_processor(directory / PROCESSOR_DIR) if (directory / PROCESSOR_DIR).is_dir() else None
-    model = VLA.from_config(config, processor)
+    model = VLA.from_config(config, processor, init_weights=False)
     weights = directory / WEIGHTS_FILE
     if not weights.is_file():
         raise CheckpointError(f"{directory}: no {WEIGHTS_FILE}")
@@ -213,7 +213,8 @@ def import_official(source: str | Path, out: str | Path, backbone_dir: str | Pat
         backbone_dir = named
     backbone_config, processor = _local_backbone(backbone_dir)
     try:
-        state_dict = torch.load(checkpoints[0], map_location="cpu", weights_only=True)
+        # memory-mapped: the 3B release is not held in memory twice while it is copied into the model
+        state_dict = torch.load(checkpoints[0], map_location="cpu", weights_only=True, mmap=True)
     except Exception as exc:
         raise CheckpointError(f"{checkpoints[0]}: cannot be read as a plain state dict ({exc})") from None
     if not isinstance(state_dict, Mapping) or not all(isinstance(v, Tensor) for v in state_dict.values()):
@@ -240,7 +241,7 @@ def import_official(source: str | Path, out: str | Path, backbone_dir: str | Pat
         raise CheckpointError(
             f"{checkpoints[0]}: backbone keys do not follow the 4.47 layout ({exc})"
         ) from None
-    model = VLA.from_config(config, processor)
+    model = VLA.from_config(config, processor, init_weights=False)
     load_weights_strict(model, state_dict, checkpoints[0])
     stats_path = source / "statistics" / "dataset_statistics.json"
     statistics = Statistics.load(stats_path) if stats_path.is_file() else None

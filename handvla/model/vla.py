@@ -11,6 +11,7 @@ returns normalised chunks ``[k, 16, 192]``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -20,6 +21,7 @@ import torch
 from PIL import Image
 from torch import Tensor, nn
 from transformers import PaliGemmaConfig, PaliGemmaProcessor
+from transformers.initialization import no_init_weights
 
 from handvla.actions.instruction import parse_instruction
 from handvla.actions.layout import CHUNK, UNIFIED_ACTION_DIM, UNIFIED_STATE_DIM
@@ -106,12 +108,18 @@ class VLA(nn.Module):
 
     @classmethod
     def from_config(
-        cls, config: VLAConfig, processor: PaliGemmaProcessor | None = None, seed: int = 0
+        cls,
+        config: VLAConfig,
+        processor: PaliGemmaProcessor | None = None,
+        seed: int = 0,
+        init_weights: bool = True,
     ) -> VLA:
-        """A randomly initialised model (seeded, the global RNG untouched)."""
+        """A randomly initialised model (seeded, the global RNG untouched). With ``init_weights=False``
+        the backbone's weights are left uninitialised (fast; for loading a checkpoint over them)."""
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            backbone = VLMBackbone.from_config(config.backbone_config())
+            with contextlib.nullcontext() if init_weights else no_init_weights():
+                backbone = VLMBackbone.from_config(config.backbone_config())
             model = cls(config, backbone, processor)
         return model.eval()
 
