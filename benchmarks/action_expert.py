@@ -5,6 +5,9 @@ embeddings and all adaLN modulations computed once per call) against the naive o
 (``cache_condition=False``: a full 2N-row DiT forward via ``predict_noise`` at every step). The two
 are timed interleaved; "rel. diff" is max |cached − naive| / max |cached| (float rounding).
 
+Then the end-to-end latency of ``VLA.predict_action`` (one VLM pass + sampling, image preprocessing
+included) with the tiny shipped model (`handvla model init --config tiny`).
+
 Usage: ``.venv/bin/python benchmarks/action_expert.py [--size DiT-B] [--device cpu] [--runs 7]``
 """
 
@@ -103,6 +106,39 @@ def main() -> None:
             f"{n:>12} {f'{cached:.1f} ({cached_min:.1f})':>16} {f'{naive:.1f} ({naive_min:.1f})':>16} "
             f"{naive / cached:>8.2f}x {diff:>10.2e}"
         )
+    predictor_latency(device, args.warmup, args.runs, args.sample_times)
+
+
+def predictor_latency(device: torch.device, warmup: int, runs: int, sample_times: list[int]) -> None:
+    """End-to-end ``predict_action`` of the tiny model (small backbone, 2-layer DiT)."""
+    import tempfile
+
+    import numpy as np
+
+    from handvla.model.checkpoints import from_pretrained, init_model
+
+    with tempfile.TemporaryDirectory() as tmp:
+        model = from_pretrained(init_model("tiny", f"{tmp}/tiny"))[0].to(device)
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (368, 480, 3), dtype=np.uint8)
+    state, smask = np.zeros(212, np.float32), np.zeros(212, bool)
+    amask = np.zeros((16, 192), bool)
+    amask[:, 51:102] = True
+    fov = np.array([1.2, 1.0], np.float32)
+    instruction = "Left hand: None. Right hand: Pick up the cup."
+    print("\nend-to-end predict_action, tiny model (480x368 image, 10 DDIM steps, CFG 5), ms per call")
+    for n in sample_times:
+        ms = _time_ms(
+            {
+                "e2e": lambda n=n: model.predict_action(
+                    image, instruction, state, smask, amask, fov, sample_times=n
+                )
+            },
+            device,
+            warmup,
+            runs,
+        )["e2e"]
+        print(f"  sample_times={n}: median {ms[0]:.1f} (min {ms[1]:.1f})")
 
 
 if __name__ == "__main__":
