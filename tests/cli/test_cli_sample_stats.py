@@ -88,3 +88,28 @@ def test_stats_compute_refuses_an_empty_directory(tmp_path):
     result = runner.invoke(app, ["stats", "compute", str(tmp_path), "--out", str(tmp_path / "s.json")])
     assert result.exit_code == 2 and "no episodes" in result.output
     shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+def test_validate_rejects_a_planted_pickle_without_running_it(tmp_path, example_episode_path):
+    import os
+    import pickle
+
+    marker = tmp_path / "pwned"
+
+    class RunsACommand:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    evil = tmp_path / "evil.npy"
+    with open(evil, "wb") as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": "|O", "fortran_order": False, "shape": ()})
+        pickle.dump(RunsACommand(), f, protocol=3)
+    result = runner.invoke(app, ["episodes", "validate", str(evil), str(example_episode_path)])
+    assert result.exit_code == 1
+    assert (
+        "INVALID" in result.output
+        and "evil.npy" in result.output
+        and "os.system" in result.output.replace("posix", "os")
+    )
+    assert "1 valid, 1 invalid" in result.output
+    assert not marker.exists()
