@@ -1,0 +1,1 @@
+"""Evaluation: held-out prediction metrics, the grasp benchmark, dataset diversity."""
