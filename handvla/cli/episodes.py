@@ -158,3 +158,16 @@ def episodes_sample(
             typer.echo(f"{side} state t, R     {sample.current_state[base : base + 6]}")
         if sample.action_mask[0, i]:
             typer.echo(f"{side} action 0 Δt,ΔR  {sample.action_list[0, 51 * i : 51 * i + 6]}")
+
+
+@app.command("export-official")
+def episodes_export_official(
+    dataset: Annotated[Path, typer.Argument(help="A handvla dataset directory.")],
+    root: Annotated[Path, typer.Argument(help="The official VITRA-1M root to write (Annotation/, Video/).")],
+) -> None:
+    """Write the official layout (episodes and videos linked, official name prefixes, statistics)."""
+    from handvla.data.export_official import export_official
+
+    with clean_errors():
+        annotation = export_official(dataset, root)
+    typer.echo(f"wrote {annotation} (videos under {root / 'Video'})")
