@@ -1,0 +1,101 @@
+"""`handvla process` and `handvla demo`: videos -> VLA episodes."""
+
+from __future__ import annotations
+
+import urllib.request
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from handvla.cli.common import EXIT_INVALID, clean_errors
+
+EXAMPLE_CLIP_URL = "https://github.com/microsoft/VITRA/raw/main/data/examples/videos/03cc49c3-a7d1-445b-9a2a-545c4fae6843.mp4"
+
+
+def process(
+    inputs: Annotated[list[Path], typer.Argument(help="Videos, or directories searched for videos.")],
+    out: Annotated[Path, typer.Option(help="The dataset directory to write (created or resumed).")],
+    name: Annotated[
+        str, typer.Option(help="Dataset name (prefix of every episode file; no '_').")
+    ] = "handvla",
+    workers: Annotated[int, typer.Option(min=1, help="Videos processed in parallel (local executor).")] = 1,
+    executor: Annotated[str, typer.Option(help="local or ray.")] = "local",
+    ray_address: Annotated[
+        str | None, typer.Option(help="Ray cluster address (default: a local Ray).")
+    ] = None,
+    intrinsics: Annotated[
+        Path | None,
+        typer.Option(help="Intrinsics: a 3x3 K (.json / .npy) or an official Ego4D intrinsics .npy."),
+    ] = None,
+    fov_deg: Annotated[
+        float | None, typer.Option(help="Horizontal FoV in degrees (instead of --intrinsics).")
+    ] = None,
+    vlm_base_url: Annotated[
+        str | None, typer.Option(help="OpenAI-compatible endpoint (or OPENAI_BASE_URL).")
+    ] = None,
+    vlm_model: Annotated[str | None, typer.Option(help="VLM model name (or HANDVLA_VLM_MODEL).")] = None,
+    vlm_api_key: Annotated[str | None, typer.Option(help="API key (or OPENAI_API_KEY).")] = None,
+    vlm_config: Annotated[
+        Path | None, typer.Option(help="A JSON/YAML file with base_url, model, api_key.")
+    ] = None,
+) -> None:
+    """Motion labeling -> segmentation -> captioning -> episodes, resumable; a manifest per video."""
+    from handvla.labeling.caption.settings import resolve_vlm_settings
+    from handvla.pipeline.runner import process as run
+    from handvla.pipeline.video_job import ProcessSettings
+
+    with clean_errors():
+        vlm = resolve_vlm_settings(
+            {"base_url": vlm_base_url, "model": vlm_model, "api_key": vlm_api_key}, vlm_config
+        )
+        settings = ProcessSettings(
+            intrinsics=None if intrinsics is None else str(intrinsics),
+            fov_deg=fov_deg,
+            vlm=None
+            if vlm is None
+            else {"base_url": vlm.base_url, "model": vlm.model, "api_key": vlm.api_key},
+        )
+        records = run(
+            inputs, out, settings, name=name, workers=workers, executor=executor, ray_address=ray_address
+        )
+    failed = [r for r in records if r.status != "done"]
+    for r in records:
+        line = f"{r.video}: {r.status}, {r.episodes} episodes, " + ", ".join(
+            f"{k} {v:.1f}s" for k, v in r.timings.items() if "." not in k
+        )
+        typer.echo(line + (f" -- {r.error}" if r.error else ""))
+    if vlm is None:
+        typer.echo("no VLM endpoint configured: episodes are written with caption_status 'pending' "
+                   "(run `handvla caption` later)")  # fmt: skip
+    typer.echo(f"dataset: {out} (manifest {out / 'manifest.jsonl'})")
+    if failed:
+        raise typer.Exit(EXIT_INVALID)
+
+
+def demo(
+    video: Annotated[
+        Path | None, typer.Option(help="A video to process (default: the official example clip).")
+    ] = None,
+    out: Annotated[Path, typer.Option(help="The dataset directory to write.")] = Path("out/demo"),
+) -> None:
+    """Run `handvla process` on one video with the embedded defaults (CPU, local, captions pending)."""
+    from handvla.pipeline.runner import process as run
+
+    with clean_errors():
+        if video is None:
+            cache = Path.home() / ".cache" / "handvla"
+            video = cache / EXAMPLE_CLIP_URL.rsplit("/", 1)[1]
+            if not video.is_file():
+                cache.mkdir(parents=True, exist_ok=True)
+                typer.echo(f"downloading the official example clip to {video}")
+                try:
+                    urllib.request.urlretrieve(EXAMPLE_CLIP_URL, video.with_suffix(".part"))
+                except OSError as exc:
+                    raise OSError(f"cannot download the example clip ({exc}); pass --video PATH") from None
+                video.with_suffix(".part").rename(video)
+        records = run([video], out, name="demo")
+    for r in records:
+        typer.echo(f"{r.video}: {r.status}, {r.episodes} episodes" + (f" -- {r.error}" if r.error else ""))
+    typer.echo(f"episodes: {out / 'episodic_annotations'}")
+    typer.echo(f"manifest: {out / 'manifest.jsonl'}")

@@ -1,0 +1,1 @@
+"""Orchestration of video -> episodes: per-video stages with caching and resume, manifest, executors."""

@@ -1,0 +1,146 @@
+"""`handvla process`: many videos -> one dataset directory, locally or on Ray.
+
+Videos are linked into ``DATASET_DIR/videos/`` (``dataset.json`` records that directory and, in its
+provenance, the original paths), processed independently (`process_video`), each outcome appended to
+``manifest.jsonl``; finished videos are skipped on a rerun; the frame index is rebuilt at the end.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict
+from multiprocessing import get_context
+from pathlib import Path
+
+from tqdm import tqdm
+
+from handvla.episodes.dataset_dir import DatasetDir, DatasetInfo, VideoSource, make_provenance
+from handvla.episodes.frame_index import build_frame_index
+from handvla.pipeline.video_job import ProcessSettings, VideoRecord, is_done, process_video
+
+VIDEO_SUFFIXES = {".mp4", ".mov", ".mkv", ".webm", ".avi", ".m4v"}
+
+
+def find_videos(inputs: Iterable[str | Path]) -> list[Path]:
+    """Video files named directly or found (recursively) in directories, sorted, without duplicates."""
+    found: dict[Path, None] = {}
+    for item in inputs:
+        path = Path(item)
+        if path.is_dir():
+            for p in sorted(path.rglob("*")):
+                if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES:
+                    found[p.resolve()] = None
+        elif path.is_file():
+            found[path.resolve()] = None
+        else:
+            raise FileNotFoundError(f"{path}: no such video or directory")
+    videos = list(found)
+    stems = [v.stem for v in videos]
+    dupes = sorted({s for s in stems if stems.count(s) > 1})
+    if dupes:
+        raise ValueError(f"several videos share a name (the video name is the file stem): {dupes}")
+    return videos
+
+
+def open_dataset(out: str | Path, name: str, videos: Sequence[Path], settings: ProcessSettings) -> DatasetDir:
+    """The dataset directory (created on the first run), with every video linked into ``videos/``."""
+    out = Path(out)
+    if (out / "dataset.json").is_file():
+        dataset = DatasetDir.open(out)
+    else:
+        info = DatasetInfo(
+            name=name,
+            videos=VideoSource("videos", "{video_name}.mp4"),
+            provenance=make_provenance(
+                {
+                    "intrinsics": settings.intrinsics,
+                    "fov_deg": settings.fov_deg,
+                    "segment": asdict(settings.segment),
+                    "vlm_model": (settings.vlm or {}).get("model"),
+                }
+            ),
+        )
+        dataset = DatasetDir.create(out, info, exist_ok=True)
+    links = out / "videos"
+    links.mkdir(exist_ok=True)
+    for video in videos:
+        link = links / f"{video.stem}.mp4"  # FFmpeg probes the container, whatever the extension
+        if not link.exists():
+            if link.is_symlink():
+                link.unlink()
+            os.symlink(video, link)
+    return dataset
+
+
+def _run_local(videos: list[Path], root: Path, settings: ProcessSettings, workers: int):
+    if workers <= 1:
+        for video in videos:
+            yield process_video(video, root, settings)
+        return
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(process_video, v, root, settings) for v in videos]
+        for future in as_completed(futures):
+            yield future.result()
+
+
+def _run_ray(videos: list[Path], root: Path, settings: ProcessSettings, address: str | None):
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("--executor ray needs ray: pip install 'handvla[cluster]'") from None
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1)(process_video)
+        pending = {task.remote(str(v), str(root), settings): v for v in videos}
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                pending.pop(ref)
+                yield ray.get(ref)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def process(
+    inputs: Iterable[str | Path],
+    out: str | Path,
+    settings: ProcessSettings | None = None,
+    name: str = "handvla",
+    workers: int = 1,
+    executor: str = "local",
+    ray_address: str | None = None,
+    progress: bool = True,
+    on_record: Callable[[VideoRecord], None] | None = None,
+) -> list[VideoRecord]:
+    """Process every video of ``inputs`` into the dataset directory ``out``; returns this run's records
+    (videos finished by an earlier run are skipped and not returned)."""
+    settings = settings or ProcessSettings()
+    videos = find_videos(inputs)
+    if not videos:
+        raise ValueError("no videos to process")
+    dataset = open_dataset(out, name, videos, settings)
+    todo = [v for v in videos if not is_done(dataset, v.stem)]
+    records: list[VideoRecord] = []
+    if todo:
+        if executor == "local":
+            stream = _run_local(todo, dataset.root, settings, workers)
+        elif executor == "ray":
+            stream = _run_ray(todo, dataset.root, settings, ray_address)
+        else:
+            raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")
+        bar = tqdm(total=len(todo), desc="videos", unit="video", disable=not progress)
+        for record in stream:
+            dataset.append_manifest(asdict(record))
+            records.append(record)
+            bar.update(1)
+            bar.set_postfix_str(f"{record.video}: {record.status}")
+            if on_record is not None:
+                on_record(record)
+        bar.close()
+    build_frame_index(dataset.root)
+    return records

@@ -1,0 +1,88 @@
+"""`handvla process` orchestration: stage caches, resume, failures, manifest. The motion stage's cache
+is seeded with synthetic whole-video episodes so these tests run fast; the real motion labeling runs
+in the tests of handvla.labeling.motion and in test_process_real_clip."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from handvla.cli import app
+from handvla.episodes.dataset_dir import DatasetDir
+from handvla.episodes.npy_io import read_episode, write_episode
+from handvla.episodes.synthetic import make_synthetic_episode
+from handvla.episodes.validate import validate_paths
+from handvla.pipeline.runner import process
+from handvla.pipeline.video_job import WORK_DIR, ProcessSettings
+from handvla.video.writer import write_video
+
+
+def _video(path, frames=60):
+    write_video(path, [np.full((48, 64, 3), 4 * k % 255, np.uint8) for k in range(frames)], fps=30)
+    return path
+
+
+def _seed_motion(out, video, frames=60, seed=0):
+    """Put a whole-video motion episode in the motion stage's cache (a wrist moving in strokes)."""
+    episode = make_synthetic_episode(frames, seed=seed, both_hands=True, caption_status="none")
+    episode = episode.replace(video_decode_frame=np.arange(frames), video_name=video.stem)
+    work = out / WORK_DIR / video.stem
+    work.mkdir(parents=True, exist_ok=True)
+    write_episode(work / "motion.npy", episode)
+
+
+def test_process_writes_valid_pending_episodes_and_resumes(tmp_path):
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    for k in range(2):
+        _video(videos / f"clip{k}.mp4")
+    out = tmp_path / "ds"
+    for k in range(2):
+        _seed_motion(out, videos / f"clip{k}.mp4", seed=k)
+    records = process([videos], out, ProcessSettings(), name="test", progress=False)
+    assert [r.status for r in records] == ["done", "done"]
+    files = DatasetDir.open(out).episode_files()
+    assert files and sum(r.episodes for r in records) == len(files)
+    assert all(c.valid for c in validate_paths(files))
+    assert all(read_episode(f).caption_status == "pending" for f in files)
+    manifest = [json.loads(line) for line in (out / "manifest.jsonl").read_text().splitlines()]
+    assert {m["video"] for m in manifest} == {"clip0", "clip1"} and all(
+        "motion" in m["timings"] for m in manifest
+    )
+    assert (out / "episode_frame_index.npz").is_file()
+    # a rerun is a no-op
+    assert process([videos], out, ProcessSettings(), name="test", progress=False) == []
+    assert len((out / "manifest.jsonl").read_text().splitlines()) == 2
+
+
+def test_an_unfinished_video_is_redone_and_a_bad_one_recorded(tmp_path):
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    _video(videos / "good.mp4")
+    (videos / "broken.mp4").write_bytes(b"not a video at all")
+    out = tmp_path / "ds"
+    _seed_motion(out, videos / "good.mp4")
+    # a crash after some episodes were written: a stale file and no done marker
+    process([videos / "good.mp4"], out, ProcessSettings(), name="test", progress=False)
+    (out / WORK_DIR / "good" / "done.json").unlink()
+    stale = DatasetDir.open(out).episodes_dir / "test_good_ep_000099.npy"
+    stale.write_bytes(b"partial")
+    records = process([videos], out, ProcessSettings(), name="test", progress=False)
+    status = {r.video: r for r in records}
+    assert status["good"].status == "done" and not stale.exists()
+    assert status["broken"].status == "failed" and "broken.mp4" in status["broken"].error
+    assert all(c.valid for c in validate_paths(DatasetDir.open(out).episode_files()))
+
+
+def test_process_cli(tmp_path):
+    video = _video(tmp_path / "v.mp4")
+    _seed_motion(tmp_path / "ds", video)
+    result = CliRunner().invoke(app, ["process", str(video), "--out", str(tmp_path / "ds"), "--name", "cli"])
+    assert result.exit_code == 0, result.output
+    assert "pending" in result.output and "v: done" in result.output
+
+
+def test_process_refuses_bad_input(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such video"):
+        process([tmp_path / "missing.mp4"], tmp_path / "ds", progress=False)
