@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from handvla.episodes.dataset_dir import DatasetDir, DatasetInfo, VideoSource, make_provenance
 from handvla.episodes.frame_index import build_frame_index
+from handvla.pipeline.report import write_index
 from handvla.pipeline.video_job import ProcessSettings, VideoRecord, is_done, process_video
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".mkv", ".webm", ".avi", ".m4v"}
@@ -143,4 +144,5 @@ def process(
                 on_record(record)
         bar.close()
     build_frame_index(dataset.root)
+    write_index(dataset)
     return records

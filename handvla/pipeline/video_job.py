@@ -133,7 +133,8 @@ def process_video(video: str | Path, dataset_root: str | Path, settings: Process
     try:
         motion = _motion(video, work, settings, record.timings, record.notes)
         lap("motion")
-        segments = _segments(motion, _fps(video), work, settings.segment)
+        fps = _fps(video)
+        segments = _segments(motion, fps, work, settings.segment)
         lap("segment")
         captions = _captions(video, motion, segments, work, settings) if settings.vlm else None
         lap("caption")
@@ -151,6 +152,10 @@ def process_video(video: str | Path, dataset_root: str | Path, settings: Process
             dataset.write_episode(episode.replace(video_name=name), number)
             number += 1
         lap("episodes")
+        from handvla.pipeline.report import write_video_report
+
+        write_video_report(dataset, name, video, fps)
+        lap("report")
         record.episodes = number
         record.status = "done"
         if not segments:

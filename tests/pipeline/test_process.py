@@ -86,3 +86,46 @@ def test_process_cli(tmp_path):
 def test_process_refuses_bad_input(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such video"):
         process([tmp_path / "missing.mp4"], tmp_path / "ds", progress=False)
+
+
+def test_report_pages(tmp_path):
+    video = _video(tmp_path / "v.mp4")
+    _seed_motion(tmp_path / "ds", video)
+    process([video], tmp_path / "ds", ProcessSettings(), name="rep", progress=False)
+    page = tmp_path / "ds" / "report" / "v" / "index.html"
+    text = page.read_text()
+    assert "speed.png" in text and "camera.png" in text and "captions pending" in text
+    assert (page.parent / "speed.png").stat().st_size > 1000
+    shots = list(page.parent.glob("rep_v_ep_*_0.jpg"))
+    assert shots and len(list(page.parent.glob("rep_v_ep_000000_*.jpg"))) == 8
+    assert "v/index.html" in (tmp_path / "ds" / "report" / "index.html").read_text()
+
+
+def test_report_renders_in_a_headless_browser(tmp_path):
+    import shutil
+    import subprocess
+
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    if browser is None:
+        pytest.skip("chromium is not installed (CI installs it with apt)")
+    video = _video(tmp_path / "v.mp4")
+    _seed_motion(tmp_path / "ds", video)
+    process([video], tmp_path / "ds", ProcessSettings(), name="rep", progress=False)
+    page = tmp_path / "ds" / "report" / "v" / "index.html"
+    shot = tmp_path / "shot.png"
+    subprocess.run(
+        [browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+         "--disable-component-update", "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}",
+         f"--screenshot={shot}", "--window-size=1000,1400", page.as_uri()],
+        check=True, timeout=120, capture_output=True,
+    )  # fmt: skip
+    from PIL import Image
+
+    image = np.asarray(Image.open(shot).convert("L"))
+    assert image.shape[0] > 500 and image.std() > 10  # the page drew plots and frames, not a blank page
+    dom = subprocess.run(
+        [browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+         f"--user-data-dir={tmp_path / 'profile2'}", "--dump-dom", page.as_uri()],
+        check=True, timeout=120, capture_output=True, text=True,
+    ).stdout  # fmt: skip
+    assert dom.count("<img") >= 10 and "captions pending" in dom
