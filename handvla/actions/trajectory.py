@@ -66,7 +66,9 @@ def integrate_hand(state: np.ndarray, actions: np.ndarray) -> HandTrajectory:
     steps = actions.shape[-2]
     state = np.broadcast_to(state, (*lead, HAND_DIM))
     actions = np.broadcast_to(actions, (*lead, steps, HAND_DIM))
-    transl = np.concatenate([state[..., None, 0:3], state[..., None, 0:3] + np.cumsum(actions[..., 0:3], -2)], -2)
+    transl = np.concatenate(
+        [state[..., None, 0:3], state[..., None, 0:3] + np.cumsum(actions[..., 0:3], -2)], -2
+    )
     d_rot = euler_xyz_to_matrix(actions[..., 3:6])  # (..., T, 3, 3)
     rot = np.empty((*lead, steps + 1, 3, 3))
     rot[..., 0, :, :] = euler_xyz_to_matrix(state[..., 3:6])
@@ -84,7 +86,9 @@ def hand_states_from_human_state(state: np.ndarray) -> dict[str, np.ndarray]:
     elif state.shape[-1] == HUMAN_ACTION_DIM:
         width = HAND_DIM
     else:
-        raise ValueError(f"a human state has {HUMAN_STATE_DIM} (or {HUMAN_ACTION_DIM}) dims, got {state.shape}")
+        raise ValueError(
+            f"a human state has {HUMAN_STATE_DIM} (or {HUMAN_ACTION_DIM}) dims, got {state.shape}"
+        )
     return {side: state[..., i * width : i * width + HAND_DIM] for i, side in enumerate(SIDES)}
 
 

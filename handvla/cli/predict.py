@@ -1,0 +1,71 @@
+"""`handvla predict`: hand trajectories for one image (official single-image inference)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from handvla.cli.common import EXIT_ERROR, clean_errors
+
+
+def predict(
+    model: Annotated[Path, typer.Option(help="A model directory.")],
+    image: Annotated[Path, typer.Option(help="The image (any PIL format; EXIF orientation applied).")],
+    instruction: Annotated[
+        str, typer.Option(help="'Left hand: ... Right hand: ...' (None. for an idle hand).")
+    ],
+    out: Annotated[Path, typer.Option(help="Output directory.")],
+    state: Annotated[
+        Path | None,
+        typer.Option(help="Official hand-state file (default: <image stem>.npy next to the image)."),
+    ] = None,
+    state_from_image: Annotated[
+        bool, typer.Option("--state-from-image", help="Estimate the hand state from the image (CPU backend).")
+    ] = False,
+    fov_deg: Annotated[
+        float | None,
+        typer.Option(help="Horizontal FoV in degrees (default: the state file's fov_x, else 60)."),
+    ] = None,
+    samples: Annotated[int, typer.Option(help="Chunks to sample.")] = 4,
+    seed: Annotated[int, typer.Option(help="Sampling seed.")] = 0,
+    hands: Annotated[
+        str, typer.Option(help="Hands to predict: auto (those in the state), left, right, both.")
+    ] = ("auto"),
+    ddim_steps: Annotated[int, typer.Option(help="DDIM steps.")] = 10,
+    cfg_scale: Annotated[float, typer.Option(help="Classifier-free guidance scale.")] = 5.0,
+    mano: Annotated[
+        Path | None,
+        typer.Option(
+            help="MANO_RIGHT.pkl / .npz for the fingertips (default $HANDVLA_MANO; else a skeleton)."
+        ),
+    ] = None,
+    fps: Annotated[float, typer.Option(help="Frame rate of the MP4.")] = 8.0,
+    video: Annotated[bool, typer.Option(help="Write trajectories.mp4.")] = True,
+) -> None:
+    """Predict K chunks, integrate them into 17 camera-frame poses per hand, write NPZ, JSON, PNG, MP4."""
+    from handvla.inference.predictor import Predictor
+    from handvla.inference.single_image import predict_single_image
+
+    if hands not in ("auto", "left", "right", "both"):
+        typer.echo(f"error: --hands must be auto, left, right or both, got {hands!r}", err=True)
+        raise typer.Exit(EXIT_ERROR)
+    with clean_errors():
+        try:
+            predictor = Predictor.from_pretrained(model, num_ddim_steps=ddim_steps, cfg_scale=cfg_scale)
+            result = predict_single_image(
+                predictor, image, instruction, out, state_path=state, state_from_estimate=state_from_image,
+                fov_deg=fov_deg, samples=samples, seed=seed, hands=hands, mano_path=mano, fps=fps,
+                video=video,
+            )  # fmt: skip
+        except NotImplementedError as err:
+            typer.echo(f"error: {err}", err=True)
+            raise typer.Exit(EXIT_ERROR) from None
+    pred = result.prediction
+    typer.echo(
+        f"{pred.actions.shape[0]} samples x {pred.actions.shape[1] + 1} poses for "
+        f"{', '.join(pred.trajectories)} (FoV {result.fov_source}, keypoints: {result.keypoint_source})"
+    )
+    for kind, path in result.files.items():
+        typer.echo(f"  {kind}: {path}")

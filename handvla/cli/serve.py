@@ -1,0 +1,61 @@
+"""`handvla serve`: an openpi-compatible websocket policy server (see `handvla.inference.server`)."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from handvla.cli.common import clean_errors
+
+
+def serve(
+    model: Annotated[Path, typer.Option(help="A model directory (handvla model init / import-official).")],
+    host: Annotated[str, typer.Option(help="Address to bind; 0.0.0.0 exposes the server to the network.")] = (
+        "127.0.0.1"
+    ),
+    port: Annotated[int, typer.Option(help="TCP port (0: any free port).")] = 8000,
+    token: Annotated[
+        str | None,
+        typer.Option(
+            help="Require 'Authorization: Api-Key <token>' (what openpi clients send with api_key). "
+            "Default: $HANDVLA_SERVE_TOKEN if set, else none."
+        ),
+    ] = None,
+    robot_statistics: Annotated[
+        Path | None, typer.Option(help="Robot (36-d XHand) statistics JSON, to accept robot states too.")
+    ] = None,
+    ddim_steps: Annotated[int, typer.Option(help="DDIM steps per sample.")] = 10,
+    cfg_scale: Annotated[float, typer.Option(help="Classifier-free guidance scale (<= 1 disables).")] = 5.0,
+    max_message_mb: Annotated[float, typer.Option(help="Largest accepted request (MiB).")] = 16.0,
+    workers: Annotated[int, typer.Option(help="Inference threads (requests beyond queue).")] = 1,
+) -> None:
+    """Serve a model over openpi's websocket + msgpack-numpy protocol (GET /healthz for liveness)."""
+    from handvla.inference.predictor import Predictor
+    from handvla.inference.server import PolicyServer, ServerConfig
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    token = token or os.environ.get("HANDVLA_SERVE_TOKEN") or None
+    with clean_errors():
+        predictor = Predictor.from_pretrained(
+            model, robot_statistics=robot_statistics, num_ddim_steps=ddim_steps, cfg_scale=cfg_scale
+        )
+        config = ServerConfig(
+            host=host,
+            port=port,
+            token=token,
+            max_message_bytes=int(max_message_mb * (1 << 20)),
+            workers=workers,
+        )
+        server = PolicyServer(predictor, config)
+    if host not in ("127.0.0.1", "localhost", "::1") and token is None:
+        typer.echo(f"warning: serving on {host} without a token", err=True)
+    typer.echo(f"serving {model} on ws://{host}:{port} (state dims {predictor.state_dims})", err=True)
+    try:
+        asyncio.run(server.serve_forever())
+    except KeyboardInterrupt:
+        pass

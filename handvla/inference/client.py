@@ -1,0 +1,57 @@
+"""A small synchronous client for `handvla.inference.server` (and any openpi-protocol server):
+numpy-2 safe, no openpi dependency. The API mirrors ``openpi_client.WebsocketClientPolicy``."""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Any
+
+from websockets.sync.client import ClientConnection, connect
+
+from handvla.inference.wire import packb, unpackb
+
+
+class PolicyServerError(RuntimeError):
+    """The server answered with an error (a text frame)."""
+
+
+class PolicyClient:
+    """``PolicyClient(host, port, api_key)``: `get_server_metadata`, `infer`, `close`."""
+
+    def __init__(
+        self, host: str = "127.0.0.1", port: int = 8000, api_key: str | None = None, timeout: float = 60
+    ):
+        headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
+        self._stack = contextlib.ExitStack()
+        self._ws: ClientConnection = self._stack.enter_context(
+            connect(
+                f"ws://{host}:{port}", compression=None, max_size=None, additional_headers=headers,
+                open_timeout=timeout,
+            )
+        )  # fmt: skip
+        self._timeout = timeout
+        self._metadata = unpackb(self._ws.recv(timeout=timeout))
+
+    def get_server_metadata(self) -> dict[str, Any]:
+        return self._metadata
+
+    def send_raw(self, message: bytes | str) -> Any:
+        """Send one frame as is; returns the decoded reply, or the text of an error frame."""
+        self._ws.send(message)
+        reply = self._ws.recv(timeout=self._timeout)
+        return reply if isinstance(reply, str) else unpackb(reply)
+
+    def infer(self, observation: dict[str, Any]) -> dict[str, Any]:
+        reply = self.send_raw(packb(observation))
+        if isinstance(reply, str):
+            raise PolicyServerError(f"error in inference server: {reply}")
+        return reply
+
+    def close(self) -> None:
+        self._stack.close()
+
+    def __enter__(self) -> PolicyClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,286 @@
+"""High-level prediction over raw (un-normalised) states: the deployment recipe of the official
+single-image script (spec §6) and of the robot readme (spec §4.2) around `VLA.predict_action`.
+
+* Human: raw 122-d state (``[L 51, βL 10, R 51, βR 10]``) + hand masks -> normalise with the model's
+  human statistics -> `pad_human_state` (212) and `pad_actions` masks (16 x 192) -> predict ->
+  first 102 dims -> un-normalise -> raw chunks ``[K, 16, 102]`` (+ integrated absolute poses).
+* Robot (XHand by default): raw 36-d state -> normalise with the robot statistics -> the embodiment's
+  robot -> human mapping (212, whole-hand masks) -> predict -> first 102 dims -> human -> robot
+  mapping -> un-normalise with the robot statistics -> raw chunks ``[K, 16, 36]``.
+
+Dims of an inactive hand (action mask False) are set to 0 in the raw output.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from handvla.actions.embodiments import XHAND, Embodiment
+from handvla.actions.instruction import parse_instruction
+from handvla.actions.layout import CHUNK, HAND_DIM, HUMAN_ACTION_DIM, HUMAN_STATE_DIM
+from handvla.actions.normalization import Statistics
+from handvla.actions.trajectory import HandTrajectory, integrate_chunks
+from handvla.actions.unified import pad_actions, pad_human_state
+
+MAX_SAMPLES = 64
+MAX_IMAGE_SIDE = 8192
+
+
+class InputError(ValueError):
+    """An observation that does not fit the model (shape, dtype, units, format)."""
+
+
+@dataclass(frozen=True)
+class HumanPrediction:
+    """``actions [K, 16, 102]`` raw human chunks, the raw ``state (122,)`` they start from, the
+    ``hand_mask (2,)`` of predicted hands and each predicted hand's ``trajectories[side]`` with
+    ``[K, 17]`` absolute camera-frame poses."""
+
+    actions: np.ndarray
+    state: np.ndarray
+    hand_mask: np.ndarray
+    trajectories: dict[str, HandTrajectory]
+
+
+def _array(x: Any, name: str) -> np.ndarray:
+    if isinstance(x, (str, bytes)) or x is None:
+        raise InputError(f"{name} must be an array, got {type(x).__name__}")
+    try:
+        return np.asarray(x)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"{name} must be an array ({err})") from None
+
+
+def check_image(image: Any) -> np.ndarray | Image.Image:
+    """An RGB ``(H, W, 3)`` uint8 array or a PIL image, else `InputError`."""
+    if isinstance(image, Image.Image):
+        return image.convert("RGB")
+    image = _array(image, "image")
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise InputError(f"image must be an (H, W, 3) uint8 RGB array, got {image.dtype} {list(image.shape)}")
+    if min(image.shape[:2]) < 1 or max(image.shape[:2]) > MAX_IMAGE_SIDE:
+        raise InputError(f"image sides must be within 1..{MAX_IMAGE_SIDE} px, got {list(image.shape[:2])}")
+    return image
+
+
+def check_instruction(instruction: Any) -> str:
+    if not isinstance(instruction, str):
+        raise InputError(f"instruction must be a string, got {type(instruction).__name__}")
+    try:
+        parse_instruction(instruction)
+    except ValueError as err:
+        raise InputError(str(err)) from None
+    return instruction
+
+
+def check_vector(x: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
+    """A finite float vector of ``shape`` (float64 copy)."""
+    x = _array(x, name)
+    if x.dtype.kind != "f":
+        raise InputError(f"{name} must be a float array (float32), got dtype {x.dtype}")
+    if x.shape != shape:
+        raise InputError(f"{name} must have shape {list(shape)}, got {list(x.shape)}")
+    if not np.all(np.isfinite(x)):
+        raise InputError(f"{name} has non-finite values")
+    return x.astype(np.float64)
+
+
+def check_mask(x: Any, name: str, steps: bool = False) -> np.ndarray:
+    """A hand mask ``(2,)`` (or ``(16, 2)`` with ``steps``) of bool / 0-1 values."""
+    x = _array(x, name)
+    shapes = [(2,), (CHUNK, 2)] if steps else [(2,)]
+    if x.shape not in shapes:
+        raise InputError(
+            f"{name} must have shape {' or '.join(str(list(s)) for s in shapes)}, got {list(x.shape)}"
+        )
+    if x.dtype != bool:
+        if x.dtype.kind not in "iuf" or not np.isin(x, (0, 1)).all():
+            raise InputError(f"{name} must be boolean, got dtype {x.dtype}")
+    x = x.astype(bool)
+    return np.broadcast_to(x, (CHUNK, 2)).copy() if steps else x
+
+
+def check_fov(x: Any) -> np.ndarray:
+    """``[fov_x, fov_y]`` radians (0.05 .. π); values that look like degrees are named as such."""
+    fov = check_vector(x, (2,), "fov")
+    if np.any(fov >= math.pi) and np.all(fov < 180):
+        raise InputError(f"fov must be in radians, got {fov.tolist()} (degrees? use radians = degrees·π/180)")
+    if not np.all((fov > 0.05) & (fov < math.pi)):
+        raise InputError(f"fov must be (horizontal, vertical) radians within (0.05, π), got {fov.tolist()}")
+    return fov.astype(np.float32)
+
+
+def check_samples(samples: Any) -> int:
+    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)):
+        raise InputError(f"samples must be an integer, got {type(samples).__name__}")
+    if not 1 <= int(samples) <= MAX_SAMPLES:
+        raise InputError(f"samples must be within 1..{MAX_SAMPLES}, got {int(samples)}")
+    return int(samples)
+
+
+class Predictor:
+    """A loaded model plus its statistics, predicting raw chunks from raw states.
+
+    Args:
+        model: a `handvla.model.vla.VLA` in eval mode.
+        statistics: human statistics (122 / 102) for `predict_human`, or robot statistics (36 / 36).
+        robot_statistics: robot statistics for `predict_robot` when ``statistics`` are human ones.
+        embodiment: the robot hand (XHand by default).
+        num_ddim_steps / cfg_scale: sampler settings (official single-image defaults 10 / 5.0).
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        statistics: Statistics | None,
+        robot_statistics: Statistics | None = None,
+        embodiment: Embodiment = XHAND,
+        num_ddim_steps: int = 10,
+        cfg_scale: float = 5.0,
+    ):
+        self.model = model
+        self.embodiment = embodiment
+        self.num_ddim_steps = num_ddim_steps
+        self.cfg_scale = cfg_scale
+        self.human_statistics = statistics if statistics is not None and statistics.kind == "human" else None
+        self.robot_statistics = robot_statistics
+        if statistics is not None and statistics.kind == "robot" and robot_statistics is None:
+            self.robot_statistics = statistics
+        if self.robot_statistics is not None:
+            self.robot_statistics.expect("robot")
+            if self.robot_statistics.state_mean.size != embodiment.dim:
+                raise InputError(
+                    f"robot statistics have {self.robot_statistics.state_mean.size} dims, the "
+                    f"{embodiment.name} embodiment {embodiment.dim}"
+                )
+
+    @classmethod
+    def from_pretrained(
+        cls, directory: str | Path, robot_statistics: str | Path | Statistics | None = None, **kwargs: Any
+    ) -> Predictor:
+        from handvla.model.checkpoints import from_pretrained
+
+        model, statistics = from_pretrained(directory)
+        if isinstance(robot_statistics, (str, Path)):
+            robot_statistics = Statistics.load(robot_statistics, kind="robot")
+        return cls(model, statistics, robot_statistics, **kwargs)
+
+    @property
+    def state_dims(self) -> dict[str, int]:
+        """The raw state dims this predictor accepts: ``{"human": 122, "robot": 36}`` (those available)."""
+        out = {}
+        if self.human_statistics is not None:
+            out["human"] = HUMAN_STATE_DIM
+        if self.robot_statistics is not None:
+            out["robot"] = self.embodiment.dim
+        return out
+
+    def _predict(
+        self, image: Any, instruction: str, state212: np.ndarray, mask212: np.ndarray,
+        amask192: np.ndarray, fov: np.ndarray, samples: int, seed: int | None,
+    ) -> np.ndarray:  # fmt: skip
+        out = self.model.predict_action(
+            image, instruction, state212.astype(np.float32), mask212, amask192, fov,
+            num_ddim_steps=self.num_ddim_steps, cfg_scale=self.cfg_scale, sample_times=samples, seed=seed,
+        )  # fmt: skip
+        return np.asarray(out, dtype=np.float64)[:, :, :HUMAN_ACTION_DIM]
+
+    def predict_human(
+        self,
+        image: Any,
+        instruction: str,
+        state: Any,
+        state_mask: Any,
+        action_mask: Any | None = None,
+        fov: Any = None,
+        samples: int = 1,
+        seed: int | None = None,
+    ) -> HumanPrediction:
+        """Raw human chunks ``[K, 16, 102]`` and their integrated poses.
+
+        ``state`` ``(122,)`` raw, ``state_mask`` ``(2,)``, ``action_mask`` ``(2,)`` / ``(16, 2)``
+        (the state mask when omitted), ``fov`` ``(2,)`` radians.
+        """
+        if self.human_statistics is None:
+            raise InputError("this model has no human statistics: it cannot take a 122-d human state")
+        image, instruction = check_image(image), check_instruction(instruction)
+        state = check_vector(state, (HUMAN_STATE_DIM,), "state")
+        state_mask = check_mask(state_mask, "state_mask")
+        amask = check_mask(state_mask if action_mask is None else action_mask, "action_mask", steps=True)
+        fov, samples = check_fov(fov), check_samples(samples)
+        if not amask.any():
+            raise InputError("action_mask selects no hand: nothing to predict")
+        normalised = self.human_statistics.normalize_state(state)
+        state212, mask212 = pad_human_state(normalised, state_mask)
+        _, amask192 = pad_actions(None, amask)
+        chunks = self._predict(image, instruction, state212, mask212, amask192, fov, samples, seed)
+        actions = self.human_statistics.denormalize_action(chunks)
+        dims = np.repeat(amask, HAND_DIM, axis=-1)  # (16, 102)
+        actions = np.where(dims, actions, 0.0).astype(np.float32)
+        hand_mask = amask.any(axis=0)
+        trajectories = integrate_chunks(actions, state, hand_mask)
+        return HumanPrediction(actions=actions, state=state, hand_mask=hand_mask, trajectories=trajectories)
+
+    def predict_robot(
+        self,
+        image: Any,
+        instruction: str,
+        state: Any,
+        state_mask: Any,
+        action_mask: Any | None = None,
+        fov: Any = None,
+        samples: int = 1,
+        seed: int | None = None,
+    ) -> np.ndarray:
+        """Raw robot chunks ``[K, 16, 2 * hand_dim]`` (36 for XHand) from a raw robot state."""
+        if self.robot_statistics is None:
+            raise InputError(
+                f"this model has no robot statistics: it cannot take a {self.embodiment.dim}-d "
+                f"{self.embodiment.name} state (give robot statistics)"
+            )
+        emb = self.embodiment
+        image, instruction = check_image(image), check_instruction(instruction)
+        state = check_vector(state, (emb.dim,), "state")
+        state_mask = check_mask(state_mask, "state_mask")
+        amask = check_mask(state_mask if action_mask is None else action_mask, "action_mask", steps=True)
+        fov, samples = check_fov(fov), check_samples(samples)
+        if not amask.any():
+            raise InputError("action_mask selects no hand: nothing to predict")
+        normalised = self.robot_statistics.normalize_state(state)
+        state212, mask212 = emb.state_to_human(normalised, state_mask)
+        _, amask192 = emb.actions_to_human(np.zeros((CHUNK, emb.dim)), amask)
+        chunks = self._predict(image, instruction, state212, mask212, amask192, fov, samples, seed)
+        actions = self.robot_statistics.denormalize_action(emb.from_human(chunks))
+        dims = np.repeat(amask, emb.hand_dim, axis=-1)
+        return np.where(dims, actions, 0.0).astype(np.float32)
+
+    def predict(self, observation: dict[str, Any]) -> np.ndarray:
+        """Raw chunks for a server observation; the state's length picks human (122) or robot (36)."""
+        state = _array(observation.get("state"), "state")
+        seed = observation.get("seed")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
+            raise InputError(f"seed must be an integer, got {type(seed).__name__}")
+        kwargs = dict(
+            image=observation.get("image"),
+            instruction=observation.get("instruction"),
+            state=state,
+            state_mask=observation.get("state_mask"),
+            action_mask=observation.get("action_mask"),
+            fov=observation.get("fov"),
+            samples=observation.get("samples", 1),
+            seed=None if seed is None else int(seed),
+        )
+        if state.shape == (HUMAN_STATE_DIM,):
+            return self.predict_human(**kwargs).actions
+        if state.shape == (self.embodiment.dim,):
+            return self.predict_robot(**kwargs)
+        raise InputError(
+            f"state must have shape [{HUMAN_STATE_DIM}] (human) or [{self.embodiment.dim}] "
+            f"({self.embodiment.name}), got {list(state.shape)}"
+        )

@@ -1,0 +1,185 @@
+"""Single-image prediction as the official ``inference_human_prediction.py`` (spec §6), minus its GPU
+hand reconstruction: image + hand state -> K sampled chunks -> 17 absolute poses per hand per sample
+(camera frame) -> NPZ + JSON + a picture and an MP4 of the predicted wrist / fingertip paths.
+
+Hand state: the official ``<image stem>.npy`` format (`handvla.inference.state_file`), or estimated
+from the image by the CPU hand backend of `handvla.perception` once it provides
+``handvla.perception.single_image.estimate_hand_state(image_rgb) -> dict`` (the official dict).
+FoV: given, else the state file's ``fov_x``, else `DEFAULT_FOV_X_DEG` (60°); ``fov_y`` follows the
+image aspect as the official computes it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from PIL import Image
+
+from handvla.actions.layout import SIDES
+from handvla.geometry import intrinsics_from_fov, matrix_to_euler_xyz
+from handvla.inference.predictor import HumanPrediction, InputError, Predictor, check_instruction
+from handvla.inference.state_file import (
+    DEFAULT_FOV_X_DEG,
+    HandStateFile,
+    fov_from_image,
+    load_image,
+    parse_state_dict,
+    read_state_file,
+    resize_short_side,
+)
+
+MANO_ENV = "HANDVLA_MANO"
+RENDER_SHORT_SIDE = 448
+Hands = Literal["auto", "left", "right", "both"]
+
+
+def state_from_image(image: Image.Image) -> HandStateFile:
+    """Estimate the hand state from the image with `handvla.perception` (when it offers one)."""
+    try:
+        from handvla.perception.single_image import estimate_hand_state  # type: ignore[import-not-found]
+    except ImportError as err:
+        raise NotImplementedError(
+            "--state-from-image is not available yet: the CPU hand backend of handvla.perception has no "
+            "single-image hand-state estimator (handvla.perception.single_image.estimate_hand_state) in "
+            f"this version ({err}); pass --state with an official <image stem>.npy state file instead"
+        ) from None
+    return parse_state_dict(estimate_hand_state(np.asarray(image)), "estimated state")
+
+
+def hand_mask_for(state: HandStateFile, hands: Hands) -> np.ndarray:
+    if hands == "auto":
+        return state.hand_mask.copy()
+    wanted = np.array([hands in ("left", "both"), hands in ("right", "both")])
+    missing = [side for side, w, have in zip(SIDES, wanted, state.hand_mask, strict=True) if w and not have]
+    if missing:
+        raise InputError(f"--hands {hands}: the state has no {' and '.join(missing)} hand")
+    return wanted
+
+
+@dataclass
+class SingleImageResult:
+    prediction: HumanPrediction
+    fov: np.ndarray
+    fov_source: str
+    keypoints: dict[str, np.ndarray]
+    keypoint_source: str
+    files: dict[str, Path] = field(default_factory=dict)
+
+
+def _to_json(prediction: HumanPrediction, meta: dict[str, Any]) -> dict[str, Any]:
+    hands = {}
+    for side, traj in prediction.trajectories.items():
+        hands[side] = {
+            "transl": np.round(traj.transl, 6).tolist(),
+            "rot_euler_xyz": np.round(matrix_to_euler_xyz(traj.rot), 6).tolist(),
+            "finger_euler_xyz": np.round(traj.finger_euler, 6).tolist(),
+        }
+    return {**meta, "poses": hands}
+
+
+def predict_single_image(
+    predictor: Predictor,
+    image_path: str | Path,
+    instruction: str,
+    out_dir: str | Path,
+    state_path: str | Path | None = None,
+    state_from_estimate: bool = False,
+    fov_deg: float | None = None,
+    samples: int = 4,
+    seed: int | None = 0,
+    hands: Hands = "auto",
+    mano_path: str | Path | None = None,
+    fps: float = 8.0,
+    video: bool = True,
+) -> SingleImageResult:
+    """Run the whole single-image pipeline and write ``prediction.npz``, ``prediction.json``,
+    ``trajectories.png`` and (``video``) ``trajectories.mp4`` into ``out_dir``."""
+    from handvla.video.writer import write_video
+    from handvla.viz.trajectories import KeypointModel, render_samples
+
+    check_instruction(instruction)
+    image, raw_size = load_image(image_path)
+    if state_path is not None and state_from_estimate:
+        raise InputError("give either a state file or --state-from-image, not both")
+    if state_from_estimate:
+        state = state_from_image(image)
+    else:
+        if state_path is None:  # the official script looks next to the image
+            state_path = Path(image_path).with_suffix(".npy")
+            if not state_path.is_file():
+                raise InputError(
+                    f"no hand state: pass --state FILE (or --state-from-image); {state_path} does not exist"
+                )
+        state = read_state_file(state_path)
+    if fov_deg is not None:
+        fov_x_deg, fov_source = float(fov_deg), "option"
+    elif state.fov_x_deg is not None:
+        fov_x_deg, fov_source = state.fov_x_deg, "state file"
+    else:
+        fov_x_deg, fov_source = DEFAULT_FOV_X_DEG, f"default {DEFAULT_FOV_X_DEG:g} deg"
+    try:
+        fov = fov_from_image(fov_x_deg, raw_size)
+    except ValueError as err:
+        raise InputError(str(err)) from None
+    mask = hand_mask_for(state, hands)
+    model_image = resize_short_side(image)
+    prediction = predictor.predict_human(
+        model_image, instruction, state.state.astype(np.float32), mask, mask, fov, samples=samples, seed=seed
+    )
+
+    mano_path = mano_path or os.environ.get(MANO_ENV) or None
+    kp_model = KeypointModel(mano_path)
+    betas = {side: state.state[i * 61 + 51 : i * 61 + 61] for i, side in enumerate(SIDES)}
+    keypoints = {
+        side: kp_model.keypoints(traj, side, betas[side]) for side, traj in prediction.trajectories.items()
+    }
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    render = resize_short_side(image, min(RENDER_SHORT_SIDE, min(image.size)))
+    w, h = render.size
+    K = intrinsics_from_fov(float(fov[0]), (h, w))
+    picture, frames = render_samples(np.asarray(render), keypoints, K)
+    files = {
+        "npz": out_dir / "prediction.npz",
+        "json": out_dir / "prediction.json",
+        "png": out_dir / "trajectories.png",
+    }
+    arrays: dict[str, np.ndarray] = {
+        "actions": prediction.actions,
+        "state": prediction.state.astype(np.float32),
+        "hand_mask": prediction.hand_mask,
+        "fov": fov,
+        "render_intrinsics": K,
+    }
+    for side, traj in prediction.trajectories.items():
+        arrays[f"{side}_transl"] = traj.transl
+        arrays[f"{side}_rot"] = traj.rot
+        arrays[f"{side}_finger_euler"] = traj.finger_euler
+        arrays[f"{side}_keypoints"] = keypoints[side]
+    np.savez_compressed(files["npz"], **arrays)
+    meta = {
+        "image": str(image_path),
+        "instruction": instruction,
+        "samples": int(prediction.actions.shape[0]),
+        "steps": int(prediction.actions.shape[1]),
+        "poses_per_hand": int(prediction.actions.shape[1] + 1),
+        "frame": "observation camera (x right, y down, z forward), metres / radians",
+        "fov_rad": fov.tolist(),
+        "fov_source": fov_source,
+        "active_hands": [side for side, m in zip(SIDES, prediction.hand_mask, strict=True) if m],
+        "keypoints": kp_model.source,
+        "seed": seed,
+        "num_ddim_steps": predictor.num_ddim_steps,
+        "cfg_scale": predictor.cfg_scale,
+    }
+    files["json"].write_text(json.dumps(_to_json(prediction, meta), indent=1))
+    Image.fromarray(picture).save(files["png"])
+    if video:
+        files["mp4"] = write_video(out_dir / "trajectories.mp4", frames, fps=fps)
+    return SingleImageResult(prediction, fov, fov_source, keypoints, kp_model.source, files)

@@ -1,0 +1,128 @@
+import concurrent.futures
+import urllib.error
+import urllib.request
+
+import msgpack
+import numpy as np
+import pytest
+from websockets.exceptions import InvalidStatus
+
+from handvla.actions.normalization import Statistics
+from handvla.inference.client import PolicyClient, PolicyServerError
+from handvla.inference.predictor import Predictor
+from handvla.inference.server import PolicyServer, ServerConfig
+from handvla.inference.wire import packb
+
+INSTR = "Left hand: None. Right hand: Pick up the cup."
+
+
+def _obs(**over):
+    rng = np.random.default_rng(0)
+    obs = {
+        "image": rng.integers(0, 255, (96, 128, 3), dtype=np.uint8),
+        "instruction": INSTR,
+        "state": np.zeros(122, np.float32),
+        "state_mask": np.array([False, True]),
+        "action_mask": np.array([False, True]),
+        "fov": np.array([1.0, 0.8], np.float32),
+    }
+    obs.update(over)
+    return obs
+
+
+@pytest.fixture(scope="module")
+def server(tiny_model_dir):
+    predictor = Predictor.from_pretrained(
+        tiny_model_dir,
+        robot_statistics=Statistics(np.zeros(36), np.ones(36), np.zeros(36), np.ones(36)),
+        num_ddim_steps=2,
+    )
+    srv = PolicyServer(predictor, ServerConfig(port=0, token="s3cret", max_message_bytes=1 << 20, workers=2))
+    srv.start()
+    yield srv
+    srv.stop()
+
+
+def _client(server, **kw):
+    return PolicyClient("127.0.0.1", server.port, api_key=kw.pop("api_key", "s3cret"), **kw)
+
+
+def test_metadata_and_roundtrip(server):
+    with _client(server) as client:
+        meta = client.get_server_metadata()
+        assert meta["protocol"] == "openpi-websocket-msgpack-numpy"
+        for key in ("image", "instruction", "state", "state_mask", "action_mask", "fov", "samples"):
+            assert {"shape", "dtype"} <= set(meta["observation"][key])
+        assert meta["observation"]["state"]["shapes"] == {"human": [122], "robot": [36]}
+        reply = client.infer(_obs(samples=3, seed=1))
+        assert reply["actions"].shape == (3, 16, 102) and reply["actions"].dtype == np.float32
+        assert "infer_ms" in reply["policy_timing"]
+        robot = client.infer(_obs(state=np.zeros(36, np.float32)))
+        assert robot["actions"].shape == (1, 16, 36)
+        assert "prev_total_ms" in robot["server_timing"]
+
+
+def test_healthz_and_auth(server):
+    with urllib.request.urlopen(f"http://127.0.0.1:{server.port}/healthz", timeout=5) as resp:
+        assert resp.status == 200 and resp.read().strip() == b"OK"
+    with pytest.raises(InvalidStatus) as err:
+        _client(server, api_key="wrong")
+    assert err.value.response.status_code == 401
+    with pytest.raises(InvalidStatus):
+        _client(server, api_key=None)
+    with pytest.raises(urllib.error.HTTPError):
+        urllib.request.urlopen(f"http://127.0.0.1:{server.port}/", timeout=5)
+
+
+def _malformed(i):
+    obs = _obs()
+    cases = [
+        b"\xc1\xc1 not msgpack",
+        "a text frame",
+        packb([1, 2, 3]),
+        packb({k: v for k, v in obs.items() if k != "image"}),
+        packb({**obs, "extra": 1}),
+        packb(_obs(image=np.zeros((10, 10), np.uint8))),
+        packb(_obs(image=np.zeros((10, 10, 3), np.float32))),
+        packb(_obs(state=np.zeros(100, np.float32))),
+        packb(_obs(state=np.zeros(122, np.int32))),
+        packb(_obs(state_mask=np.array([0.3, 1.0]))),
+        packb(_obs(fov=np.array([60.0, 40.0], np.float32))),
+        packb(_obs(instruction="pick up the cup")),
+        packb(_obs(instruction=np.zeros(3))),
+        packb(_obs(samples=0)),
+        packb(_obs(samples="4")),
+        packb(_obs(action_mask=np.zeros(2, bool))),
+        msgpack.packb({"image": {b"__ndarray__": True, b"data": b"12", b"dtype": "<f4", b"shape": [9]}}),
+        msgpack.packb({"image": {b"__ndarray__": True, b"data": b"", b"dtype": "|O", b"shape": [0]}}),
+        b"\0" * ((1 << 20) + 10),  # over max_message_bytes
+    ]
+    return cases[i % len(cases)]
+
+
+def test_hundred_malformed_requests_leave_the_server_serving(server):
+    with _client(server) as client:
+        for i in range(100):
+            reply = client.send_raw(_malformed(i))
+            assert isinstance(reply, str) and reply.startswith("error: "), (i, reply)
+        # same connection still answers
+        assert client.infer(_obs())["actions"].shape == (1, 16, 102)
+        with pytest.raises(PolicyServerError, match="unknown keys"):
+            client.infer({**_obs(), "bogus": 1})
+    with _client(server) as other:
+        assert other.infer(_obs())["actions"].shape == (1, 16, 102)
+
+
+def test_several_clients_at_once(server):
+    def work(seed):
+        with _client(server) as client:
+            return [client.infer(_obs(seed=seed))["actions"] for _ in range(3)]
+
+    with concurrent.futures.ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(work, [1, 1, 2, 3]))
+    np.testing.assert_array_equal(results[0][0], results[1][2])  # same seed, same answer
+    assert all(len(r) == 3 for r in results)
+
+
+def test_binds_to_localhost_by_default():
+    assert ServerConfig().host == "127.0.0.1"

@@ -1,0 +1,50 @@
+import msgpack
+import numpy as np
+import pytest
+
+from handvla.inference.wire import WireError, packb, unpackb
+
+
+def test_roundtrip():
+    obj = {
+        "image": np.arange(24, dtype=np.uint8).reshape(2, 4, 3),
+        "state": np.linspace(0, 1, 5, dtype=np.float32),
+        "mask": np.array([True, False]),
+        "n": np.int64(3),
+        "text": "hi",
+        "nested": {"x": [1, 2.5]},
+    }
+    out = unpackb(packb(obj))
+    for key in ("image", "state", "mask"):
+        assert out[key].dtype == obj[key].dtype
+        np.testing.assert_array_equal(out[key], obj[key])
+    assert out["n"] == 3 and isinstance(out["n"], np.int64)
+    assert out["text"] == "hi" and out["nested"] == {"x": [1, 2.5]}
+
+
+def test_layout_is_openpis():
+    raw = msgpack.unpackb(packb({"a": np.zeros((2, 3), np.float32)}))
+    entry = raw["a"]
+    assert entry[b"__ndarray__"] is True and entry[b"dtype"] == "<f4" and entry[b"shape"] == [2, 3]
+    assert len(entry[b"data"]) == 24
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"\xc1garbage",
+        msgpack.packb({b"__ndarray__": True, b"data": b"\0" * 3, b"dtype": "<f4", b"shape": [1]}),
+        msgpack.packb({b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "|O", b"shape": [1]}),
+        msgpack.packb({b"__ndarray__": True, b"data": b"", b"dtype": "nonsense", b"shape": [0]}),
+        msgpack.packb({b"__ndarray__": True, b"data": b"", b"dtype": "<f4", b"shape": [-1]}),
+        msgpack.packb({b"__ndarray__": True, b"data": b"", b"dtype": "<f4", b"shape": [1 << 20, 1 << 20]}),
+    ],
+)
+def test_malformed(payload):
+    with pytest.raises(WireError):
+        unpackb(payload)
+
+
+def test_refuses_object_arrays():
+    with pytest.raises(WireError):
+        packb({"a": np.array([object()])})
