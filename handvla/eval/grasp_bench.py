@@ -26,17 +26,20 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image
 from scipy.spatial import cKDTree
 
+from handvla import __version__
 from handvla.actions.instruction import parse_instruction
 from handvla.geometry import orthonormality_error, unproject
 
 IMAGE_NAMES = ("image.png", "image.jpg")
 ITEM_JSON = "item.json"
 POINTS_FILE = "object_points.npy"
+TIPS = (4, 8, 12, 16, 20)  # OpenPose fingertips
 
 
 class BenchmarkError(ValueError):
@@ -223,3 +226,47 @@ def write_item(
     np.save(directory / POINTS_FILE, np.asarray(object_points, dtype=np.float64))
     load_item(directory)
     return directory
+
+
+def run_grasp_benchmark(
+    predictor: Any, bench_dir: str | Path, keypoints: Any, samples: int = 4, seed: int = 0
+) -> dict[str, Any]:
+    """Score ``predictor`` on every item: K chunks of the grasping hand, fingertips through
+    ``keypoints`` (`handvla.viz.trajectories.KeypointModel`), min distance to the object points."""
+    from handvla.inference.state_file import parse_state_dict
+
+    rows = []
+    for path in list_items(bench_dir):
+        item = load_item(path)
+        raw = {
+            side: ({0: vars(item.state[side])} if side in item.state else {}) for side in ("left", "right")
+        }
+        state = parse_state_dict(raw, str(path))
+        hand = ("left", "right").index(item.hand)
+        action_mask = np.zeros((16, 2), dtype=bool)
+        action_mask[:, hand] = True
+        pred = predictor.predict_human(
+            item.image, item.instruction, state.state, state.hand_mask, action_mask=action_mask,
+            fov=item.fov, samples=samples, seed=seed,
+        )  # fmt: skip
+        traj = pred.trajectories[item.hand]
+        beta = item.state[item.hand].beta
+        tips = keypoints.keypoints(traj, item.hand, beta)[..., TIPS, :]  # (K, 17, 5, 3)
+        rows.append(
+            {
+                "item": item.item_id,
+                "score_m": item_score(tips[:, 1:], item.object_points),
+                "initial_m": chunk_distance(tips[0, 0], item.object_points),
+            }
+        )
+    return {
+        "score": summarize_scores(np.array([r["score_m"] for r in rows])),
+        "initial_position_baseline": summarize_scores(np.array([r["initial_m"] for r in rows])),
+        "items": rows,
+        "settings": {
+            "samples": samples,
+            "seed": seed,
+            "fingertip_model": getattr(keypoints, "source", "unknown"),
+        },
+        "versions": {"handvla": __version__},
+    }

@@ -1,0 +1,6 @@
+"""Labeling: 3D motion labels (camera, intrinsics, hands) of videos as VITRA-1M episodes."""
+
+from handvla.labeling.motion import MotionOptions, MotionResult, label_motion
+from handvla.labeling.motion_world import CleaningOptions, clean_world_track
+
+__all__ = ["CleaningOptions", "MotionOptions", "MotionResult", "clean_world_track", "label_motion"]

@@ -1,0 +1,29 @@
+"""Perception for motion labeling: one small Protocol per estimator (`protocols`) and CPU
+implementations: camera motion (`camera_motion`), intrinsics (`intrinsics`), camera poses
+(`colmap_poses`), hands (`mediapipe_hands`, `hand3d`, `masks`) and metric scale (`scale`)."""
+
+from handvla.perception.protocols import (
+    CameraMotionEstimator,
+    CameraMotionResult,
+    CameraPoseEstimator,
+    CameraPoses,
+    HandDetections,
+    HandEstimator,
+    HandObservation,
+    IntrinsicsEstimator,
+    IntrinsicsResult,
+    MetricScaleEstimator,
+)
+
+__all__ = [
+    "CameraMotionEstimator",
+    "CameraMotionResult",
+    "CameraPoseEstimator",
+    "CameraPoses",
+    "HandDetections",
+    "HandEstimator",
+    "HandObservation",
+    "IntrinsicsEstimator",
+    "IntrinsicsResult",
+    "MetricScaleEstimator",
+]

@@ -1,0 +1,167 @@
+"""Hands with MediaPipe Tasks ``HandLandmarker`` (VIDEO mode, CPU).
+
+**Model file.** mediapipe >= 0.10.30 ships no model and the official ``hand_landmarker.task`` lives on
+a server that may be unreachable. `hand_landmarker_model` resolves it in this order:
+
+1. an explicit path, or the ``HANDVLA_HAND_LANDMARKER`` environment variable;
+2. ``<cache>/hand_landmarker.task`` (``<cache>`` = ``$HANDVLA_CACHE`` or ``~/.cache/handvla``);
+3. assembled into the cache from a mediapipe 0.10.x wheel, which bundles the same two networks:
+   ``palm_detection_full.tflite`` becomes ``hand_detector.tflite`` and ``hand_landmark_full.tflite``
+   becomes ``hand_landmarks_detector.tflite``, stored uncompressed in a zip. The wheel is taken from
+   ``$HANDVLA_MEDIAPIPE_WHEEL``, from ``<cache>``, or fetched with ``pip download --no-deps
+   mediapipe==0.10.21``. When none works, `HandModelError` says what to do.
+
+**Handedness.** On non-mirrored video the Tasks API labels the subject's hands correctly (measured on
+the VITRA example: the right hand is "Right" on every frame), so frames are not flipped. When two hands
+carry the same label in one frame the higher-scoring one is kept; identities are the sides.
+
+**Thresholds.** Detection / presence / tracking confidence 0.3: 20/25 right-hand frames on the example
+against 16/25 at 0.5; the rare extra hand it adds is removed later as a short track island.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import zipfile
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from handvla.perception.protocols import HandDetections, HandObservation
+
+MODEL_NAME = "hand_landmarker.task"
+WHEEL_VERSION = "0.10.21"
+_MEMBERS = {
+    "hand_detector.tflite": "mediapipe/modules/palm_detection/palm_detection_full.tflite",
+    "hand_landmarks_detector.tflite": "mediapipe/modules/hand_landmark/hand_landmark_full.tflite",
+}
+
+
+class HandModelError(RuntimeError):
+    """The hand landmarker model cannot be found or assembled."""
+
+
+def cache_dir() -> Path:
+    """``$HANDVLA_CACHE`` or ``~/.cache/handvla``."""
+    return Path(os.environ.get("HANDVLA_CACHE", Path.home() / ".cache" / "handvla"))
+
+
+def assemble_task_file(wheel: str | Path, out: str | Path) -> Path:
+    """Write ``hand_landmarker.task`` to ``out`` from the tflite files of a mediapipe 0.10.x wheel."""
+    wheel, out = Path(wheel), Path(out)
+    try:
+        with zipfile.ZipFile(wheel) as src:
+            blobs = {name: src.read(member) for name, member in _MEMBERS.items()}
+    except (OSError, zipfile.BadZipFile, KeyError) as err:
+        raise HandModelError(f"{wheel} is not a mediapipe 0.10.x wheel with hand models: {err}") from err
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp")
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as dst:
+        for name, blob in blobs.items():
+            dst.writestr(name, blob)
+    tmp.replace(out)
+    return out
+
+
+def _find_wheel(folder: Path) -> Path | None:
+    wheels = sorted(folder.glob("mediapipe-0.10.*.whl")) if folder.is_dir() else []
+    return wheels[-1] if wheels else None
+
+
+def hand_landmarker_model(path: str | Path | None = None, download: bool = True) -> Path:
+    """Path of a ``hand_landmarker.task`` (see the module docstring for the search order)."""
+    explicit = path or os.environ.get("HANDVLA_HAND_LANDMARKER")
+    if explicit:
+        p = Path(explicit)
+        if not p.is_file():
+            raise HandModelError(f"hand landmarker model {p} does not exist")
+        return p
+    cache = cache_dir()
+    target = cache / MODEL_NAME
+    if target.is_file():
+        return target
+    wheel_env = os.environ.get("HANDVLA_MEDIAPIPE_WHEEL")
+    wheel = Path(wheel_env) if wheel_env else _find_wheel(cache)
+    problem = ""
+    if wheel is None and download:
+        cache.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, "-m", "pip", "download", "--no-deps", f"mediapipe=={WHEEL_VERSION}"]
+        cmd += ["--only-binary=:all:", "-d", str(cache)]
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        wheel = _find_wheel(cache)
+        if wheel is None:
+            problem = f" (pip download failed: {proc.stderr.strip()[-300:]})"
+    if wheel is None:
+        raise HandModelError(
+            f"no hand landmarker model: set HANDVLA_HAND_LANDMARKER to a hand_landmarker.task, put one at "
+            f"{target}, or put a mediapipe-{WHEEL_VERSION} wheel (pip download --no-deps "
+            f"mediapipe=={WHEEL_VERSION}) into {cache} or HANDVLA_MEDIAPIPE_WHEEL{problem}"
+        )
+    return assemble_task_file(wheel, target)
+
+
+class MediaPipeHands:
+    """`HandEstimator` with MediaPipe Tasks HandLandmarker in VIDEO mode."""
+
+    def __init__(self, model_path: str | Path | None = None, confidence: float = 0.3, num_hands: int = 2):
+        self.model_path = model_path
+        self.confidence = float(confidence)
+        self.num_hands = int(num_hands)
+
+    def __call__(self, frames: Iterable[np.ndarray], fps: float) -> HandDetections:
+        try:
+            import mediapipe as mp
+            from mediapipe.tasks.python import BaseOptions, vision
+        except (ImportError, OSError) as err:  # pragma: no cover - environment problem
+            raise HandModelError(f"mediapipe (>= 0.10.30, Tasks API) is not usable: {err}") from err
+        model = hand_landmarker_model(self.model_path)
+        options = vision.HandLandmarkerOptions(
+            base_options=BaseOptions(model_asset_path=str(model)),
+            running_mode=vision.RunningMode.VIDEO,
+            num_hands=self.num_hands,
+            min_hand_detection_confidence=self.confidence,
+            min_hand_presence_confidence=self.confidence,
+            min_tracking_confidence=self.confidence,
+        )
+        out: list[dict[str, HandObservation]] = []
+        size = (0, 0)
+        fps = float(fps) if fps and fps > 0 else 30.0
+        landmarker = vision.HandLandmarker.create_from_options(options)
+        try:
+            last_ms = -1
+            for t, frame in enumerate(frames):
+                frame = np.ascontiguousarray(frame)
+                size = frame.shape[:2]
+                ms = max(int(round(t * 1000.0 / fps)), last_ms + 1)
+                last_ms = ms
+                result = landmarker.detect_for_video(
+                    mp.Image(image_format=mp.ImageFormat.SRGB, data=frame), ms
+                )
+                out.append(_observations(result, size))
+        finally:
+            landmarker.close()
+        return HandDetections(frames=out, image_size=(int(size[0]), int(size[1])))
+
+
+def _observations(result, size: tuple[int, int]) -> dict[str, HandObservation]:
+    h, w = size
+    found: dict[str, HandObservation] = {}
+    for lms, world, hd in zip(
+        result.hand_landmarks, result.hand_world_landmarks, result.handedness, strict=True
+    ):
+        cat = hd[0]
+        side = "right" if cat.category_name.lower().startswith("r") else "left"
+        pts = np.array([[p.x * w, p.y * h, p.z * w] for p in lms], dtype=np.float64)
+        obs = HandObservation(
+            side=side,
+            score=float(cat.score),
+            keypoints_2d=pts[:, :2],
+            keypoints_z=pts[:, 2],
+            world=np.array([[p.x, p.y, p.z] for p in world], dtype=np.float64),
+        )
+        if side not in found or obs.score > found[side].score:
+            found[side] = obs
+    return found
