@@ -1,0 +1,61 @@
+"""`handvla caption DATASET_DIR`: caption the pending episodes of a dataset directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from handvla.cli.common import EXIT_ERROR, EXIT_INVALID, clean_errors
+
+
+def caption(
+    dataset: Annotated[Path, typer.Argument(help="A dataset directory (with dataset.json).")],
+    vlm_base_url: Annotated[
+        str | None, typer.Option(help="OpenAI-compatible endpoint (or OPENAI_BASE_URL).")
+    ] = None,
+    vlm_model: Annotated[str | None, typer.Option(help="VLM model name (or HANDVLA_VLM_MODEL).")] = None,
+    vlm_api_key: Annotated[str | None, typer.Option(help="API key (or OPENAI_API_KEY).")] = None,
+    vlm_config: Annotated[
+        Path | None, typer.Option(help="A JSON/YAML file with base_url, model, api_key.")
+    ] = None,
+    cache_dir: Annotated[
+        Path | None, typer.Option(help="Where replies are cached (default: DATASET/work/vlm-cache).")
+    ] = None,
+    concurrency: Annotated[int, typer.Option(min=1, help="Requests in flight at once.")] = 4,
+    timeout: Annotated[float, typer.Option(min=1.0, help="Seconds per HTTP request.")] = 60.0,
+    max_retries: Annotated[int, typer.Option(min=0, help="Retries per request (429 / 5xx / network).")] = 5,
+) -> None:
+    """Caption every episode whose caption_status is "pending", then rebuild the frame index; episodes
+    whose requests fail stay pending (rerun: cached replies are not requested again)."""
+    from handvla.labeling.caption.dataset import CACHE_DIR, caption_dataset
+    from handvla.labeling.caption.settings import resolve_vlm_settings
+
+    with clean_errors():
+        vlm = resolve_vlm_settings(
+            {"base_url": vlm_base_url, "model": vlm_model, "api_key": vlm_api_key}, vlm_config
+        )
+        if vlm is None:
+            typer.echo(
+                "error: no VLM endpoint configured (pass --vlm-base-url and --vlm-model, --vlm-config, or "
+                "set OPENAI_BASE_URL and HANDVLA_VLM_MODEL)",
+                err=True,
+            )
+            raise typer.Exit(EXIT_ERROR)
+        client = vlm.client(
+            cache_dir=cache_dir or dataset / CACHE_DIR,
+            concurrency=concurrency,
+            timeout=timeout,
+            max_retries=max_retries,
+        )
+        report = caption_dataset(dataset, client)
+    for eid, why in report.failed.items():
+        typer.echo(f"FAILED {eid}: {why}")
+    typer.echo(
+        f"{len(report.captioned)} captioned, {len(report.no_caption)} without a meaningful action (none), "
+        f"{len(report.failed)} failed (still pending), {report.skipped} already done; "
+        f"{client.stats.requests} requests, {client.stats.cache_hits} cached"
+    )
+    if report.failed:
+        raise typer.Exit(EXIT_INVALID)

@@ -1,0 +1,252 @@
+"""A small client for OpenAI-compatible chat-completions endpoints, with retries and a disk cache.
+
+* ``POST {base_url}/chat/completions`` with ``{"model", "messages", ...params}``; the reply's
+  ``choices[0].message.content`` (a string, or a list of text parts) is returned.
+* Retries with exponential backoff (and jitter) on HTTP 408 / 409 / 429 / 5xx, timeouts and
+  connection errors, waiting at least the ``Retry-After`` the server asks for (capped at
+  ``max_retry_after`` seconds); other HTTP errors and malformed replies raise `VLMError` at once.
+* At most ``concurrency`` requests are in flight per client (a semaphore shared by all threads).
+* Replies are cached on disk under ``cache_dir/<k[:2]>/<k>.json`` where ``k`` is the SHA-256 of the
+  canonical JSON of the request (model, messages with their images, params); writes are atomic, so a
+  rerun with the same requests sends nothing.
+"""
+
+from __future__ import annotations
+
+import base64
+import email.utils
+import hashlib
+import http.client
+import json
+import random
+import threading
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from handvla.episodes.atomic import atomic_write_text
+
+RETRY_STATUSES = frozenset({408, 409, 429})
+
+
+class VLMError(RuntimeError):
+    """A request that failed for good (after retries, or at once for errors that retrying cannot fix)."""
+
+
+@dataclass
+class ClientStats:
+    """Counters of one client (updated under its lock)."""
+
+    requests: int = 0  # HTTP requests sent (retries included)
+    cache_hits: int = 0
+    retries: int = 0
+    failures: int = 0  # calls that raised VLMError
+
+
+def image_part(data: bytes, mime: str | None = None) -> dict[str, Any]:
+    """An ``image_url`` content part holding ``data`` (JPEG or PNG bytes) as a base64 data URL."""
+    if mime is None:
+        mime = "image/png" if data[:8] == b"\x89PNG\r\n\x1a\n" else "image/jpeg"
+    url = f"data:{mime};base64,{base64.b64encode(data).decode('ascii')}"
+    return {"type": "image_url", "image_url": {"url": url}}
+
+
+def text_part(text: str) -> dict[str, Any]:
+    """A ``text`` content part."""
+    return {"type": "text", "text": text}
+
+
+def request_key(model: str, messages: list[dict[str, Any]], params: dict[str, Any]) -> str:
+    """SHA-256 (hex) of the canonical JSON of a request."""
+    body = {"model": model, "messages": messages, "params": params}
+    canonical = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+    return hashlib.sha256(canonical.encode("utf-8")).hexdigest()
+
+
+def parse_retry_after(value: str | None) -> float | None:
+    """Seconds of a ``Retry-After`` header (delta-seconds or an HTTP date), None when absent or bad."""
+    if not value:
+        return None
+    value = value.strip()
+    try:
+        return max(0.0, float(value))
+    except ValueError:
+        pass
+    try:
+        when = email.utils.parsedate_to_datetime(value)
+    except (TypeError, ValueError):
+        return None
+    return max(0.0, when.timestamp() - time.time())
+
+
+def reply_content(reply: Any) -> str:
+    """The text of ``choices[0].message.content`` of a chat-completions reply (raises `VLMError`)."""
+    try:
+        content = reply["choices"][0]["message"]["content"]
+    except (KeyError, IndexError, TypeError):
+        snippet = json.dumps(reply)[:300] if not isinstance(reply, str) else reply[:300]
+        raise VLMError(f"malformed reply (no choices[0].message.content): {snippet}") from None
+    if isinstance(content, list):  # a list of content parts
+        content = "".join(p.get("text", "") for p in content if isinstance(p, dict))
+    if not isinstance(content, str):
+        raise VLMError(f"malformed reply: message content is {type(content).__name__}, not text")
+    return content
+
+
+class VLMClient:
+    """An OpenAI-compatible chat-completions client (thread-safe).
+
+    Args:
+        base_url: the API root, e.g. ``https://api.openai.com/v1`` (``/chat/completions`` is appended).
+        model: the model name sent with every request.
+        api_key: sent as ``Authorization: Bearer ...`` when given.
+        timeout: seconds per HTTP request.
+        max_retries: retries after the first try of a request.
+        cache_dir: where replies are cached (None: no cache).
+        concurrency: the most requests in flight at once.
+        backoff: the first retry's delay in seconds (doubled per retry, up to ``max_backoff``).
+        params: extra request fields (e.g. ``temperature``, ``max_tokens``); they are part of the
+            cache key.
+    """
+
+    def __init__(
+        self,
+        base_url: str,
+        model: str,
+        api_key: str | None = None,
+        timeout: float = 60.0,
+        max_retries: int = 5,
+        cache_dir: str | Path | None = None,
+        concurrency: int = 4,
+        backoff: float = 1.0,
+        max_backoff: float = 60.0,
+        max_retry_after: float = 300.0,
+        params: dict[str, Any] | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+    ):
+        if not base_url or not model:
+            raise ValueError("base_url and model are required")
+        if concurrency < 1 or max_retries < 0 or timeout <= 0:
+            raise ValueError("concurrency must be >= 1, max_retries >= 0 and timeout > 0")
+        self.base_url = base_url.rstrip("/")
+        self.model = model
+        self.api_key = api_key
+        self.timeout = float(timeout)
+        self.max_retries = int(max_retries)
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
+        self.concurrency = int(concurrency)
+        self.backoff = float(backoff)
+        self.max_backoff = float(max_backoff)
+        self.max_retry_after = float(max_retry_after)
+        self.params = dict(params or {})
+        self.stats = ClientStats()
+        self._sleep = sleep
+        self._lock = threading.Lock()
+        self._slots = threading.BoundedSemaphore(self.concurrency)
+
+    @property
+    def url(self) -> str:
+        return f"{self.base_url}/chat/completions"
+
+    def __repr__(self) -> str:  # never shows the key
+        return f"VLMClient(base_url={self.base_url!r}, model={self.model!r}, cache_dir={self.cache_dir})"
+
+    def _count(self, name: str) -> None:
+        with self._lock:
+            setattr(self.stats, name, getattr(self.stats, name) + 1)
+
+    # --- cache ------------------------------------------------------------------------------------
+
+    def _cache_path(self, key: str) -> Path | None:
+        return None if self.cache_dir is None else self.cache_dir / key[:2] / f"{key}.json"
+
+    def _cache_get(self, key: str) -> str | None:
+        path = self._cache_path(key)
+        if path is None or not path.is_file():
+            return None
+        try:
+            entry = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None  # unreadable entries are refetched and overwritten
+        content = entry.get("content") if isinstance(entry, dict) else None
+        return content if isinstance(content, str) and entry.get("key") == key else None
+
+    def _cache_put(self, key: str, content: str) -> None:
+        path = self._cache_path(key)
+        if path is not None:
+            entry = {"key": key, "model": self.model, "content": content, "time": time.time()}
+            atomic_write_text(path, json.dumps(entry, ensure_ascii=False))
+
+    # --- requests ---------------------------------------------------------------------------------
+
+    def chat(self, messages: list[dict[str, Any]], **params: Any) -> str:
+        """The reply text of one chat-completions request (cached; raises `VLMError`)."""
+        params = {**self.params, **params}
+        key = request_key(self.model, messages, params)
+        cached = self._cache_get(key)
+        if cached is not None:
+            self._count("cache_hits")
+            return cached
+        try:
+            content = reply_content(self._post({"model": self.model, "messages": messages, **params}))
+        except VLMError:
+            self._count("failures")
+            raise
+        self._cache_put(key, content)
+        return content
+
+    def _delay(self, attempt: int, retry_after: float | None) -> float:
+        delay = min(self.max_backoff, self.backoff * 2**attempt) * random.uniform(0.5, 1.0)
+        if retry_after is not None:
+            delay = max(delay, min(retry_after, self.max_retry_after))
+        return delay
+
+    def _post(self, body: dict[str, Any]) -> Any:
+        data = json.dumps(body).encode("utf-8")
+        headers = {"Content-Type": "application/json", "Accept": "application/json"}
+        if self.api_key:
+            headers["Authorization"] = f"Bearer {self.api_key}"
+        attempt = 0
+        while True:
+            retry_after: float | None = None
+            try:
+                with self._slots:
+                    self._count("requests")
+                    request = urllib.request.Request(self.url, data=data, headers=headers, method="POST")
+                    with urllib.request.urlopen(request, timeout=self.timeout) as response:
+                        raw = response.read()
+                try:
+                    return json.loads(raw)
+                except ValueError:
+                    raise VLMError(f"malformed reply (not JSON): {raw[:300]!r}") from None
+            except urllib.error.HTTPError as err:
+                detail = _error_body(err)
+                if err.code not in RETRY_STATUSES and err.code < 500:
+                    raise VLMError(f"HTTP {err.code} from {self.url}: {detail}") from None
+                reason = f"HTTP {err.code}: {detail}"
+                retry_after = parse_retry_after(err.headers.get("Retry-After") if err.headers else None)
+            except (TimeoutError, ConnectionError, http.client.HTTPException) as err:
+                reason = f"{type(err).__name__}: {err}"
+            except urllib.error.URLError as err:
+                reason = f"connection error: {err.reason}"
+            if attempt >= self.max_retries:
+                raise VLMError(f"{self.url}: gave up after {attempt + 1} tries ({reason})")
+            self._count("retries")
+            self._sleep(self._delay(attempt, retry_after))
+            attempt += 1
+
+
+def _error_body(err: urllib.error.HTTPError) -> str:
+    try:
+        text = err.read().decode("utf-8", "replace")
+    except Exception:
+        return str(err.reason)
+    try:
+        message = json.loads(text)["error"]["message"]
+        return str(message)[:300]
+    except (ValueError, KeyError, TypeError):
+        return text[:300] or str(err.reason)
