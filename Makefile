@@ -15,8 +15,11 @@ $(BIN)/handvla: pyproject.toml
 
 install: $(BIN)/handvla
 
+# the official example clip when ../shared/data has it; otherwise `handvla demo` downloads it
+DEMO_VIDEO ?= $(wildcard ../shared/data/vitra_example/03cc49c3-a7d1-445b-9a2a-545c4fae6843.mp4)
+
 demo: install
-	$(BIN)/handvla episodes demo --out out/demo
+	$(BIN)/handvla demo $(if $(DEMO_VIDEO),--video $(DEMO_VIDEO)) --out out/demo
 
 test: install
 	$(BIN)/ruff check .

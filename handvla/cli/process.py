@@ -97,5 +97,6 @@ def demo(
         records = run([video], out, name="demo")
     for r in records:
         typer.echo(f"{r.video}: {r.status}, {r.episodes} episodes" + (f" -- {r.error}" if r.error else ""))
-    typer.echo(f"episodes: {out / 'episodic_annotations'}")
+    typer.echo(f"episodes: {out / 'episodic_annotations'} (captions pending: no VLM endpoint in the demo)")
+    typer.echo(f"report:   {out / 'report' / 'index.html'}")
     typer.echo(f"manifest: {out / 'manifest.jsonl'}")
