@@ -22,7 +22,11 @@ def predict(
         typer.Option(help="Official hand-state file (default: <image stem>.npy next to the image)."),
     ] = None,
     state_from_image: Annotated[
-        bool, typer.Option("--state-from-image", help="Estimate the hand state from the image (CPU backend).")
+        bool,
+        typer.Option(
+            "--state-from-image",
+            help="Estimate the hand state from the image (CPU: MediaPipe + IK; FoV --fov-deg, else 60).",
+        ),
     ] = False,
     fov_deg: Annotated[
         float | None,
@@ -52,16 +56,12 @@ def predict(
         typer.echo(f"error: --hands must be auto, left, right or both, got {hands!r}", err=True)
         raise typer.Exit(EXIT_ERROR)
     with clean_errors():
-        try:
-            predictor = Predictor.from_pretrained(model, num_ddim_steps=ddim_steps, cfg_scale=cfg_scale)
-            result = predict_single_image(
-                predictor, image, instruction, out, state_path=state, state_from_estimate=state_from_image,
-                fov_deg=fov_deg, samples=samples, seed=seed, hands=hands, mano_path=mano, fps=fps,
-                video=video,
-            )  # fmt: skip
-        except NotImplementedError as err:
-            typer.echo(f"error: {err}", err=True)
-            raise typer.Exit(EXIT_ERROR) from None
+        predictor = Predictor.from_pretrained(model, num_ddim_steps=ddim_steps, cfg_scale=cfg_scale)
+        result = predict_single_image(
+            predictor, image, instruction, out, state_path=state, state_from_estimate=state_from_image,
+            fov_deg=fov_deg, samples=samples, seed=seed, hands=hands, mano_path=mano, fps=fps,
+            video=video,
+        )  # fmt: skip
     pred = result.prediction
     typer.echo(
         f"{pred.actions.shape[0]} samples x {pred.actions.shape[1] + 1} poses for "

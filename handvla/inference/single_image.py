@@ -3,10 +3,11 @@ hand reconstruction: image + hand state -> K sampled chunks -> 17 absolute poses
 (camera frame) -> NPZ + JSON + a picture and an MP4 of the predicted wrist / fingertip paths.
 
 Hand state: the official ``<image stem>.npy`` format (`handvla.inference.state_file`), or estimated
-from the image by the CPU hand backend of `handvla.perception` once it provides
-``handvla.perception.single_image.estimate_hand_state(image_rgb) -> dict`` (the official dict).
-FoV: given, else the state file's ``fov_x``, else `DEFAULT_FOV_X_DEG` (60°); ``fov_y`` follows the
-image aspect as the official computes it.
+from the (EXIF-transposed) image by the CPU hand backend,
+`handvla.perception.single_image.estimate_hand_state` (MediaPipe landmarks, palm-lift depth, IK;
+``beta`` zeros), with the given FoV or its default of 60°; no hand found is an `InputError`.
+FoV: given, else the state file's ``fov_x`` (for an estimated state: the FoV it used), else
+`DEFAULT_FOV_X_DEG` (60°); ``fov_y`` follows the image aspect as the official computes it.
 """
 
 from __future__ import annotations
@@ -38,17 +39,17 @@ RENDER_SHORT_SIDE = 448
 Hands = Literal["auto", "left", "right", "both"]
 
 
-def state_from_image(image: Image.Image) -> HandStateFile:
-    """Estimate the hand state from the image with `handvla.perception` (when it offers one)."""
+def state_from_image(image: Image.Image, fov_deg: float | None = None) -> HandStateFile:
+    """Estimate the hand state from the image with `handvla.perception.single_image` (CPU; ``fov_deg``
+    horizontal, default 60°). No hand detected raises `InputError`."""
+    from handvla.perception.mediapipe_hands import HandModelError
+    from handvla.perception.single_image import NoHandError, estimate_hand_state
+
     try:
-        from handvla.perception.single_image import estimate_hand_state  # type: ignore[import-not-found]
-    except ImportError as err:
-        raise NotImplementedError(
-            "--state-from-image is not available yet: the CPU hand backend of handvla.perception has no "
-            "single-image hand-state estimator (handvla.perception.single_image.estimate_hand_state) in "
-            f"this version ({err}); pass --state with an official <image stem>.npy state file instead"
-        ) from None
-    return parse_state_dict(estimate_hand_state(np.asarray(image)), "estimated state")
+        raw = estimate_hand_state(np.asarray(image.convert("RGB")), fov_deg)
+    except (NoHandError, HandModelError) as err:
+        raise InputError(f"--state-from-image: {err}") from None
+    return parse_state_dict(raw, "estimated state")
 
 
 def hand_mask_for(state: HandStateFile, hands: Hands) -> np.ndarray:
@@ -107,7 +108,7 @@ def predict_single_image(
     if state_path is not None and state_from_estimate:
         raise InputError("give either a state file or --state-from-image, not both")
     if state_from_estimate:
-        state = state_from_image(image)
+        state = state_from_image(image, fov_deg)
     else:
         if state_path is None:  # the official script looks next to the image
             state_path = Path(image_path).with_suffix(".npy")
@@ -119,7 +120,8 @@ def predict_single_image(
     if fov_deg is not None:
         fov_x_deg, fov_source = float(fov_deg), "option"
     elif state.fov_x_deg is not None:
-        fov_x_deg, fov_source = state.fov_x_deg, "state file"
+        fov_x_deg = state.fov_x_deg
+        fov_source = f"estimated state (default {fov_x_deg:g} deg)" if state_from_estimate else "state file"
     else:
         fov_x_deg, fov_source = DEFAULT_FOV_X_DEG, f"default {DEFAULT_FOV_X_DEG:g} deg"
     try:

@@ -165,3 +165,31 @@ def _observations(result, size: tuple[int, int]) -> dict[str, HandObservation]:
         if side not in found or obs.score > found[side].score:
             found[side] = obs
     return found
+
+
+def detect_image(
+    image_rgb: np.ndarray, model_path: str | Path | None = None, confidence: float = 0.3, num_hands: int = 2
+) -> dict[str, HandObservation]:
+    """Hands in one RGB ``(H, W, 3)`` uint8 image with HandLandmarker in IMAGE mode (no tracking),
+    one `HandObservation` per side (the higher-scoring one when two carry the same label)."""
+    try:
+        import mediapipe as mp
+        from mediapipe.tasks.python import BaseOptions, vision
+    except (ImportError, OSError) as err:  # pragma: no cover - environment problem
+        raise HandModelError(f"mediapipe (>= 0.10.30, Tasks API) is not usable: {err}") from err
+    image_rgb = np.ascontiguousarray(image_rgb, dtype=np.uint8)
+    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+        raise ValueError(f"image must be (H, W, 3) RGB, got shape {image_rgb.shape}")
+    options = vision.HandLandmarkerOptions(
+        base_options=BaseOptions(model_asset_path=str(hand_landmarker_model(model_path))),
+        running_mode=vision.RunningMode.IMAGE,
+        num_hands=int(num_hands),
+        min_hand_detection_confidence=float(confidence),
+        min_hand_presence_confidence=float(confidence),
+    )
+    landmarker = vision.HandLandmarker.create_from_options(options)
+    try:
+        result = landmarker.detect(mp.Image(image_format=mp.ImageFormat.SRGB, data=image_rgb))
+    finally:
+        landmarker.close()
+    return _observations(result, image_rgb.shape[:2])

@@ -9,6 +9,7 @@ from typer.testing import CliRunner
 from handvla.cli import app
 from handvla.episodes.npy_io import encode_episode_dict
 from handvla.inference.state_file import StateFileError, fov_from_image, read_state_file
+from handvla.perception.mediapipe_hands import HandModelError, hand_landmarker_model
 
 EXAMPLE = Path("/work/shared/data/vitra_example/images")
 INSTR = "Left hand: None. Right hand: Pick up the cup."
@@ -114,8 +115,22 @@ def test_clear_errors(tiny_model_dir, image_path, tmp_path):
         "left",
     )
     assert r.exit_code == 2 and "no left hand" in r.output
+    r = _run(tiny_model_dir, image_path, tmp_path / "o", "--instruction", INSTR, "--state-from-image",
+             "--state", str(state))  # fmt: skip
+    assert r.exit_code == 2 and "not both" in r.output
+
+
+def _need_hand_model():
+    try:
+        hand_landmarker_model(download=False)
+    except HandModelError as err:
+        pytest.skip(f"no hand landmarker model: {err}")
+
+
+def test_state_from_image_without_a_hand(tiny_model_dir, image_path, tmp_path):
+    _need_hand_model()
     r = _run(tiny_model_dir, image_path, tmp_path / "o", "--instruction", INSTR, "--state-from-image")
-    assert r.exit_code == 2 and "not available yet" in r.output
+    assert r.exit_code == 2 and "no hand detected" in r.output
 
 
 def test_state_file_format_errors(tmp_path):
@@ -148,3 +163,16 @@ def test_official_example(tiny_model_dir, tmp_path):
         u, v = K[0, 0] * p[0] / p[2] + K[0, 2], K[1, 1] * p[1] / p[2] + K[1, 2]
         assert 0 < u < 2 * K[0, 2] and 0 < v < 2 * K[1, 2]
     assert (out / "trajectories.mp4").is_file()
+
+
+@pytest.mark.skipif(not (EXAMPLE / "0002.jpg").is_file(), reason="official example absent")
+def test_state_from_image_example(tiny_model_dir, tmp_path):
+    _need_hand_model()
+    out = tmp_path / "out"
+    r = _run(tiny_model_dir, EXAMPLE / "0002.jpg", out, "--instruction", INSTR, "--state-from-image",
+             "--samples", "1", "--no-video")  # fmt: skip
+    assert r.exit_code == 0, r.output
+    meta = json.loads((out / "prediction.json").read_text())
+    assert meta["active_hands"] == ["right"] and meta["fov_source"] == "estimated state (default 60 deg)"
+    with np.load(out / "prediction.npz") as npz:
+        assert npz["right_transl"].shape == (1, 17, 3) and 0.2 < npz["right_transl"][0, 0, 2] < 1.5

@@ -1,0 +1,98 @@
+"""The official single-image hand state estimated from one RGB image on CPU.
+
+`estimate_hand_state` returns the dict of the official ``<image stem>.npy`` (read by
+`handvla.inference.state_file.parse_state_dict`)::
+
+    {"left":  {0: {"beta": (10,), "hand_pose": (15, 3, 3), "global_orient": (3, 3), "transl": (3,)}} or {},
+     "right": {...} or {},
+     "fov_x": horizontal field of view in degrees}
+
+Steps, all with the CPU components of the video pipeline:
+
+1. **Hands**: MediaPipe Tasks HandLandmarker in IMAGE mode (`mediapipe_hands.detect_image`); on
+   non-mirrored images its handedness is the subject's, so the image is not flipped.
+2. **Camera**: ``fov_x_deg`` when given, else `DEFAULT_FOV_X_DEG` = 60° horizontal (the static-camera
+   default of `handvla.perception.intrinsics`; single-image self-calibration is not available on CPU),
+   square pixels, principal point at the centre of the image as passed (i.e. after any EXIF transpose).
+3. **Depth**: the palm lift of `hand3d` with `DEFAULT_HAND_SCALE` (one frame, no temporal smoothing).
+   The absolute depth scales with the focal: a wrong FoV moves the hand along its ray, so its image
+   projection stays right.
+4. **Rotations**: `hand3d.fit_rotations` (`solve_ik`, prior "mean", `default_skeleton`), which returns
+   VITRA's stored convention for either side (for a left hand ``global_orient`` is the mirror conjugate
+   ``M R M`` of the right-model rotation, as the official stores it; ``hand_pose`` right-model).
+5. **Fields**: ``transl`` = the lifted wrist (keypoint 0) in the camera frame (x right, y down,
+   z forward, metres), ``beta`` = zeros (the mean MANO shape; a monocular CPU shape estimate is not
+   better than the mean), all float32.
+
+No hand found raises `NoHandError`.
+
+**Measured** on the VITRA example images (reference ``.npy`` FoV, 1707x1280 after the EXIF transpose):
+0002.jpg (right hand) wrist 9.7 px from the reference's projected ``transl``, ``global_orient`` 5.8° off,
+depth 0.61 m against 0.46 m; 0001.jpg (left hand) wrist 91 px off (MediaPipe's wrist is at the visible
+wrist crease, the reference ~3 cm down the forearm) and the hand is labelled "Right" by MediaPipe
+(score 0.98), so it comes out as a right hand: handedness on a single image is MediaPipe's, unchecked.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from handvla.actions.layout import BETA_DIM, SIDES
+from handvla.geometry import intrinsics_from_fov
+from handvla.perception.hand3d import (
+    DEFAULT_HAND_SCALE,
+    default_skeleton,
+    fit_rotations,
+    lift_rays,
+    palm_depth,
+)
+from handvla.perception.intrinsics import DEFAULT_STATIC_FOV_DEG
+from handvla.perception.mediapipe_hands import detect_image
+
+DEFAULT_FOV_X_DEG = DEFAULT_STATIC_FOV_DEG
+
+
+class NoHandError(ValueError):
+    """No hand was detected in the image."""
+
+
+def estimate_hand_state(
+    image_rgb: np.ndarray,
+    fov_x_deg: float | None = None,
+    model_path: str | Path | None = None,
+    confidence: float = 0.3,
+    hand_scale: float = DEFAULT_HAND_SCALE,
+) -> dict:
+    """The official single-image state dict of ``image_rgb`` ``(H, W, 3)`` uint8 (module docstring)."""
+    image_rgb = np.asarray(image_rgb)
+    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+        raise ValueError(f"image must be (H, W, 3) RGB, got shape {image_rgb.shape}")
+    fov = float(DEFAULT_FOV_X_DEG if fov_x_deg is None else fov_x_deg)
+    if not 1.0 < fov < 179.0:
+        raise ValueError(f"fov_x must be given in degrees within (1, 179), got {fov}")
+    h, w = image_rgb.shape[:2]
+    K = intrinsics_from_fov(np.radians(fov), (h, w))
+    found = detect_image(image_rgb.astype(np.uint8, copy=False), model_path, confidence)
+    if not found:
+        raise NoHandError(
+            f"no hand detected in the {w}x{h} image (MediaPipe HandLandmarker, confidence {confidence:g}); "
+            "pass --state with an official <image stem>.npy state file instead"
+        )
+    skeleton = default_skeleton()
+    state: dict = {side: {} for side in SIDES}
+    for side, obs in found.items():
+        q = lift_rays(obs.keypoints_2d, obs.keypoints_z, K)
+        joints = q * palm_depth(q, obs.world, hand_scale)
+        glob, pose, _ = fit_rotations(joints[None], np.ones(1, dtype=bool), side, skeleton)
+        state[side] = {
+            0: {
+                "beta": np.zeros(BETA_DIM, dtype=np.float32),
+                "hand_pose": pose[0].astype(np.float32),
+                "global_orient": glob[0].astype(np.float32),
+                "transl": joints[0].astype(np.float32),
+            }
+        }
+    state["fov_x"] = fov
+    return state
