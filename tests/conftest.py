@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from vlm_server import ChatServer, running_server
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 EXAMPLE_EPISODE = "vitra_example/Ego4D_03cc49c3-a7d1-445b-9a2a-545c4fae6843_ep_example.npy"
@@ -23,3 +25,10 @@ def shared_file(relpath: str) -> Path:
 def example_episode_path() -> Path:
     """The official VITRA example annotation (25 frames, right hand)."""
     return shared_file(EXAMPLE_EPISODE)
+
+
+@pytest.fixture
+def vlm_server() -> Iterator[ChatServer]:
+    """A real chat-completions server on 127.0.0.1 (see ``tests/vlm_server.py``)."""
+    with running_server() as srv:
+        yield srv

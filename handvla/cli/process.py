@@ -19,7 +19,12 @@ def process(
     name: Annotated[
         str, typer.Option(help="Dataset name (prefix of every episode file; no '_').")
     ] = "handvla",
-    workers: Annotated[int, typer.Option(min=1, help="Videos processed in parallel (local executor).")] = 1,
+    workers: Annotated[
+        int,
+        typer.Option(
+            min=1, help="Videos processed in parallel (local executor; ray: the CPUs of a local Ray)."
+        ),
+    ] = 1,
     executor: Annotated[str, typer.Option(help="local or ray.")] = "local",
     ray_address: Annotated[
         str | None, typer.Option(help="Ray cluster address (default: a local Ray).")

@@ -86,14 +86,21 @@ def _run_local(videos: list[Path], root: Path, settings: ProcessSettings, worker
             yield future.result()
 
 
-def _run_ray(videos: list[Path], root: Path, settings: ProcessSettings, address: str | None):
+def _run_ray(videos: list[Path], root: Path, settings: ProcessSettings, address: str | None, workers: int):
+    """Each video a Ray task of 1 CPU; joins the running Ray (``ray.init`` done by the caller), else the
+    cluster at ``address``, else starts a local Ray of ``workers`` CPUs (all CPUs when ``workers`` is 1)."""
     try:
         import ray
     except ImportError:
         raise RuntimeError("--executor ray needs ray: pip install 'handvla[cluster]'") from None
     started = not ray.is_initialized()
     if started:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        if address is None:  # a local Ray: num_cpus may only be given when starting one
+            options = {"num_cpus": workers} if workers > 1 else {}
+        else:
+            options = {"address": address}
+        ray.init(include_dashboard=False, log_to_driver=False, **options)
     try:
         task = ray.remote(num_cpus=1)(process_video)
         pending = {task.remote(str(v), str(root), settings): v for v in videos}
@@ -131,7 +138,7 @@ def process(
         if executor == "local":
             stream = _run_local(todo, dataset.root, settings, workers)
         elif executor == "ray":
-            stream = _run_ray(todo, dataset.root, settings, ray_address)
+            stream = _run_ray(todo, dataset.root, settings, ray_address, workers)
         else:
             raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")
         bar = tqdm(total=len(todo), desc="videos", unit="video", disable=not progress)

@@ -75,6 +75,65 @@ def test_an_unfinished_video_is_redone_and_a_bad_one_recorded(tmp_path):
     assert all(c.valid for c in validate_paths(DatasetDir.open(out).episode_files()))
 
 
+def _episodes(out) -> dict[str, dict]:
+    """Every episode of a dataset directory, as its fields (arrays compared with np.array_equal)."""
+    return {f.name: read_episode(f).to_dict() for f in DatasetDir.open(out).episode_files()}
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, np.ndarray):
+        return np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    return a == b
+
+
+def test_ray_executor_gives_the_local_episodes(tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'handvla[cluster]')")
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    for k in range(3):
+        _video(videos / f"clip{k}.mp4")
+    for out in (tmp_path / "local", tmp_path / "ray"):
+        for k in range(3):
+            _seed_motion(out, videos / f"clip{k}.mp4", seed=k)
+    local = process([videos], tmp_path / "local", ProcessSettings(), name="test", progress=False)
+    assert not ray.is_initialized()
+    # no address and workers=2: the runner starts (and stops) a local Ray of 2 CPUs
+    records = process(
+        [videos], tmp_path / "ray", ProcessSettings(), name="test", workers=2, executor="ray", progress=False
+    )
+    assert not ray.is_initialized()
+    assert sorted((r.video, r.status, r.episodes) for r in records) == sorted(
+        (r.video, r.status, r.episodes) for r in local
+    )
+    assert all(r.status == "done" for r in records)
+    a, b = _episodes(tmp_path / "local"), _episodes(tmp_path / "ray")
+    assert a and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    assert (tmp_path / "ray" / "episode_frame_index.npz").is_file()
+    manifest = (tmp_path / "ray" / "manifest.jsonl").read_text().splitlines()
+    assert sorted(json.loads(line)["video"] for line in manifest) == ["clip0", "clip1", "clip2"]
+    # a rerun is a no-op (and starts no Ray: nothing to do)
+    assert process([videos], tmp_path / "ray", ProcessSettings(), executor="ray", progress=False) == []
+
+
+def test_ray_executor_joins_a_running_ray(tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'handvla[cluster]')")
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    video = _video(tmp_path / "v.mp4")
+    _seed_motion(tmp_path / "ds", video)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        records = process([video], tmp_path / "ds", ProcessSettings(), executor="ray", progress=False)
+        assert ray.is_initialized()  # the caller's Ray is left running
+    finally:
+        ray.shutdown()
+    assert [r.status for r in records] == ["done"] and records[0].episodes > 0
+
+
 def test_process_cli(tmp_path):
     video = _video(tmp_path / "v.mp4")
     _seed_motion(tmp_path / "ds", video)
