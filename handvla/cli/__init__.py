@@ -5,11 +5,29 @@ from __future__ import annotations
 import typer
 
 from handvla.cli import episodes, model, stats
+from handvla.cli.analyze import analyze
+from handvla.cli.caption import caption
+from handvla.cli.evaluate import bench_app, eval_app
+from handvla.cli.motion import motion
+from handvla.cli.predict import predict
+from handvla.cli.process import demo, process
+from handvla.cli.serve import serve
+from handvla.cli.train import train_command
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
 app.add_typer(episodes.app, name="episodes")
 app.add_typer(stats.app, name="stats")
 app.add_typer(model.app, name="model")
+app.command("train")(train_command)
+app.command("analyze")(analyze)
+app.add_typer(eval_app, name="eval")
+app.add_typer(bench_app, name="bench")
+app.command("predict")(predict)
+app.command("serve")(serve)
+app.command("motion")(motion)
+app.command("process")(process)
+app.command("demo")(demo)
+app.command("caption")(caption)
 
 
 def main() -> None:

@@ -14,10 +14,11 @@ from collections.abc import Iterable
 import numpy as np
 from tqdm import tqdm
 
-from handvla.actions.layout import HAND_DIM, HUMAN_STATE_HAND_DIM, SIDES
+from handvla.actions.layout import HAND_DIM, HUMAN_STATE_HAND_DIM, SIDES, XHAND_HAND_DIM
 from handvla.actions.normalization import Statistics, StatisticsAccumulator
 from handvla.data.human_sample import HumanSample, human_sample
 from handvla.data.label_transform import flip_sample
+from handvla.data.robot_sample import TeleEpisode, robot_sample
 from handvla.episodes.records import Episode
 
 
@@ -48,4 +49,29 @@ def human_statistics(
             sample = human_sample(episode, int(frame), rng, chunk=1)
             add_sample(acc, sample)
             add_sample(acc, flip_sample(sample))
+    return acc.finish(dataset_name, num_traj=num_traj)
+
+
+def robot_statistics(
+    episodes: Iterable[TeleEpisode], dataset_name: str, total: int | None = None
+) -> Statistics:
+    """Statistics of teleoperation episodes (`TeleEpisode`) in the robot's own space: every frame's
+    valid first action row and valid state, per hand (no flip: a robot hand is not mirrored). A hand
+    that never appears gets mean 0 and std 1 (its entries are always masked)."""
+    acc = StatisticsAccumulator(XHAND_HAND_DIM, XHAND_HAND_DIM)
+    num_traj = 0
+    for episode in tqdm(episodes, total=total, desc=f"statistics {dataset_name}", unit="episode"):
+        num_traj += 1
+        for frame in range(episode.num_frames - 1):
+            sample = robot_sample(episode, frame)
+            for i, side in enumerate(SIDES):
+                block = slice(i * XHAND_HAND_DIM, (i + 1) * XHAND_HAND_DIM)
+                if sample.action_mask[0, i]:
+                    acc.add("action", side, sample.action_list[0, block])
+                if sample.current_state_mask[i]:
+                    acc.add("state", side, sample.current_state[block])
+    for key in ("state", "action"):
+        for side in SIDES:
+            if acc.count(key, side) == 0:
+                acc.add(key, side, np.stack([np.ones(XHAND_HAND_DIM), -np.ones(XHAND_HAND_DIM)]))
     return acc.finish(dataset_name, num_traj=num_traj)

@@ -120,6 +120,8 @@ class VLA(nn.Module):
             torch.manual_seed(seed)
             with contextlib.nullcontext() if init_weights else no_init_weights():
                 backbone = VLMBackbone.from_config(config.backbone_config())
+            # lm_head shares the embedding table (as in the official model), whatever the init path did
+            backbone.lm_head.weight = backbone.model.language_model.embed_tokens.weight
             model = cls(config, backbone, processor)
         return model.eval()
 

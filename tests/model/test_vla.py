@@ -89,6 +89,7 @@ def test_save_load_round_trip_is_exact(tiny, tmp_path):
     }
     loaded, stats = from_pretrained(path)
     assert stats.kind == "human"
+    assert loaded.backbone.lm_head.weight is loaded.backbone.model.language_model.embed_tokens.weight
     a = tiny.predict_action(image, INSTRUCTION, state, state_mask, action_mask, fov, seed=3)
     b = loaded.predict_action(image, INSTRUCTION, state, state_mask, action_mask, fov, seed=3)
     np.testing.assert_array_equal(a, b)

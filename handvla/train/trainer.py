@@ -1,0 +1,593 @@
+"""The training loop: ``train(config, data, run_dir, ...)`` (the ``handvla train`` command).
+
+One process per device (``torchrun``); ``strategy`` ``ddp`` or ``fsdp`` (FSDP2 ``fully_shard`` of
+every Gemma-2 decoder layer, SigLIP encoder layer and the DiT, then the root; parameters reshard
+after backward only, the official ``shard-grad-op``). Mixed precision = bf16 autocast of the vision
+tower and language model on CUDA (fp32 master weights, fp32 DiT and FoV MLP, as official); CPU runs
+are fp32. Per optimiser step: ``A`` micro-batches per rank (``A = total / (batch × world)``), each
+loss divided by ``A``; gradients clipped to ``optim.grad_clip``; lrs from `BackboneFreezeSchedule`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from handvla.actions.normalization import Statistics
+from handvla.data.collate import VLACollator
+from handvla.model.checkpoints import (
+    from_pretrained,
+    import_official,
+    init_model,
+    load_weights_strict,
+    read_config,
+    save_pretrained,
+)
+from handvla.model.vla import VLA, VLAConfig
+from handvla.train import checkpoint as ckpt
+from handvla.train.config import ConfigError, TrainConfig, config_from_dict
+from handvla.train.data import (
+    DataSpec,
+    MicroBatchSchedule,
+    build_datasets,
+    compute_statistics,
+    discover_sources,
+    make_split,
+    micro_batch_seed,
+    read_split,
+    training_exclusions,
+    write_split,
+)
+from handvla.train.optim import BackboneFreezeSchedule, make_optimizer, set_trainable
+
+CONFIG_FILE = "config.json"
+STATISTICS_FILE = "statistics.json"
+METRICS_FILE = "metrics.jsonl"
+MODEL_DIR = "model"
+
+
+class TrainingError(RuntimeError):
+    """A run that cannot start or must stop (the message says why and what was kept)."""
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    model_dir: Path | None
+    steps: int
+    losses: list[float] = field(default_factory=list)
+
+
+# ------------------------------------------------------------------ distributed
+
+
+@dataclass
+class Dist:
+    world_size: int = 1
+    rank: int = 0
+    local_rank: int = 0
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    created_group: bool = False
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world_size > 1:
+            dist.barrier()
+
+
+def setup_distributed() -> Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    cuda = torch.cuda.is_available()
+    device = torch.device("cuda", local) if cuda else torch.device("cpu")
+    if cuda:
+        torch.cuda.set_device(device)
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    created = False
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if cuda else "gloo")
+        created = True
+    return Dist(world, rank, local, device, created)
+
+
+def _all_mean(values: torch.Tensor, env: Dist) -> torch.Tensor:
+    if env.world_size > 1:
+        values = values.clone()
+        dist.all_reduce(values)
+        values /= env.world_size
+    return values
+
+
+# ------------------------------------------------------------------ model
+
+
+def _has_weights(directory: Path) -> bool:
+    return any(directory.glob("*.safetensors")) or any(directory.glob("*.safetensors.index.json"))
+
+
+def build_model(config: TrainConfig, init: str | None, work: Path) -> tuple[VLA, Statistics | None]:
+    """The initial model: ``init`` (ours or an official release) or a fresh ``model.arch``."""
+    m = config.model
+    if init:
+        path = Path(init)
+        if (path / "configs" / "config.json").is_file():
+            out = work / "imported"
+            if not (out / "config.json").is_file():
+                import_official(path, out, backbone_dir=m.backbone)
+            return from_pretrained(out)
+        read_config(path)  # a clear error when it is not a model directory
+        return from_pretrained(path)
+    if m.arch == "tiny":
+        with tempfile.TemporaryDirectory() as tmp:
+            model, _ = from_pretrained(init_model("tiny", Path(tmp) / "tiny", seed=m.seed))
+        return model, None
+    if m.backbone is None:
+        raise ConfigError(
+            "model.arch vitra-3b needs model.backbone=DIR (a local PaliGemma-2-3B-224 directory)"
+        )
+    backbone_dir = Path(m.backbone)
+    if not _has_weights(backbone_dir):
+        warnings.warn(f"{backbone_dir}: no weights, the backbone starts from random values", stacklevel=2)
+        with tempfile.TemporaryDirectory() as tmp:
+            model, _ = from_pretrained(init_model("vitra-3b", Path(tmp) / "m", backbone_dir, seed=m.seed))
+        return model, None
+    from handvla.model.action_expert import ActionExpertConfig
+    from handvla.model.backbone import VLMBackbone
+    from handvla.model.tiny_backbone import load_processor
+
+    backbone = VLMBackbone.from_pretrained(backbone_dir)
+    expert = ActionExpertConfig(size="DiT-B", token_size=backbone.hidden_size)
+    vla_config = VLAConfig(backbone=backbone.config.to_dict(), action_expert=expert)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(m.seed)
+        model = VLA(vla_config, backbone, load_processor(backbone_dir))
+    return model, None
+
+
+def _fsdp_wrap(model: VLA) -> None:
+    try:
+        from torch.distributed.fsdp import fully_shard, register_fsdp_forward_method
+    except ImportError as exc:  # pragma: no cover - torch < 2.6
+        raise NotImplementedError("FSDP2 (torch.distributed.fsdp.fully_shard) is not in this torch") from exc
+    for layer in model.backbone.model.language_model.layers:
+        fully_shard(layer, reshard_after_forward=False)
+    vision = model.backbone.model.vision_tower
+    for layer in getattr(vision, "vision_model", vision).encoder.layers:
+        fully_shard(layer, reshard_after_forward=False)
+    fully_shard(model.act_model.net, reshard_after_forward=False)
+    register_fsdp_forward_method(model.act_model.net, "loss")  # the VLA calls .loss(), not forward
+    fully_shard(model, reshard_after_forward=False)
+
+
+def _full_state(model: torch.nn.Module, optimizer: torch.optim.Optimizer | None, fsdp: bool) -> tuple:
+    """``(model state, optimizer state)``, unsharded on CPU (collective under FSDP)."""
+    if not fsdp:
+        return model.state_dict(), (optimizer.state_dict() if optimizer is not None else None)
+    from torch.distributed.checkpoint.state_dict import (
+        StateDictOptions,
+        get_model_state_dict,
+        get_optimizer_state_dict,
+    )
+
+    options = StateDictOptions(full_state_dict=True, cpu_offload=True)
+    msd = get_model_state_dict(model, options=options)
+    osd = get_optimizer_state_dict(model, optimizer, options=options) if optimizer is not None else None
+    return msd, osd
+
+
+def _load_optimizer(model, optimizer, state: dict, fsdp: bool) -> None:
+    if not fsdp:
+        optimizer.load_state_dict(state)
+        return
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
+
+    set_optimizer_state_dict(model, optimizer, state, options=StateDictOptions(full_state_dict=True))
+
+
+# ------------------------------------------------------------------ loggers
+
+
+class Loggers:
+    """``metrics.jsonl`` always (rank 0); TensorBoard / W&B when asked for and installed."""
+
+    def __init__(self, run_dir: Path, names: list[str], config: dict, enabled: bool):
+        self.enabled = enabled
+        self.file = open(run_dir / METRICS_FILE, "a") if enabled else None
+        self.tb = None
+        self.wandb = None
+        if not enabled:
+            return
+        for name in names:
+            if name == "tensorboard":
+                try:
+                    from torch.utils.tensorboard import SummaryWriter
+                except ImportError:
+                    warnings.warn("tensorboard is not installed; not logging to it", stacklevel=2)
+                    continue
+                self.tb = SummaryWriter(str(run_dir / "tensorboard"))
+            elif name == "wandb":
+                try:
+                    import wandb
+                except ImportError:
+                    warnings.warn("wandb is not installed; not logging to it", stacklevel=2)
+                    continue
+                self.wandb = wandb.init(project="handvla", dir=str(run_dir), config=config)
+            else:
+                raise ConfigError(f"unknown logger {name!r} (tensorboard, wandb)")
+
+    def log(self, record: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        self.file.write(json.dumps(record) + "\n")
+        self.file.flush()
+        step = record["step"]
+        numbers = {k: v for k, v in record.items() if isinstance(v, (int, float)) and k != "step"}
+        if self.tb is not None:
+            for k, v in numbers.items():
+                self.tb.add_scalar(k, v, step)
+        if self.wandb is not None:
+            self.wandb.log(numbers, step=step)
+
+    def close(self) -> None:
+        if self.file is not None:
+            self.file.close()
+        if self.tb is not None:
+            self.tb.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+# ------------------------------------------------------------------ run setup
+
+
+def _write_json_atomic(path: Path, payload: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=1))
+    tmp.replace(path)
+
+
+def _resolve_run(
+    config: TrainConfig | None,
+    data: list[DataSpec],
+    run_dir: Path,
+    init: str | None,
+    resume: bool,
+    overrides: list[str] | None = None,
+) -> tuple[TrainConfig, list[DataSpec], str | None, Path | None]:
+    """Config, data and init of a new or resumed run; the checkpoint to resume from (or None)."""
+    latest = ckpt.latest_checkpoint(run_dir)
+    if not resume:
+        if latest is not None:
+            raise TrainingError(f"{run_dir} already holds checkpoints; pass --resume to continue that run")
+        if config is None:
+            raise ConfigError("a new run needs --config")
+        return config, data, init, None
+    saved_path = run_dir / CONFIG_FILE
+    if not saved_path.is_file():
+        raise TrainingError(f"{run_dir}: nothing to resume (no {CONFIG_FILE})")
+    saved = json.loads(saved_path.read_text())
+    run = saved.pop("run", {})
+    if config is None:
+        from handvla.train.config import _merge, parse_override
+
+        raw = saved
+        for text in overrides or ():
+            raw = _merge(raw, parse_override(text))
+        config = config_from_dict(raw)
+    if not data:
+        data = [DataSpec(Path(d["path"]), d["weight"]) for d in run.get("data", [])]
+    return config, data, init or run.get("init"), latest
+
+
+def train(
+    config: TrainConfig | None,
+    data: list[DataSpec],
+    run_dir: str | Path,
+    init: str | None = None,
+    resume: bool = False,
+    overrides: list[str] | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Run (or continue, ``resume``) a training run in ``run_dir``; see the module docstring.
+
+    On resume the run's saved ``config.json`` is used (``overrides`` applied on top) unless
+    ``config`` is given, and the saved data / init when none are given.
+    """
+    run_dir = Path(run_dir)
+    env = setup_distributed()
+    # CPU: flush denormal floats to zero; the small model's activations drift into the denormal
+    # range within a few dozen steps and each step then runs several times slower
+    flush = env.device.type == "cpu" and torch.set_flush_denormal(True)
+    try:
+        return _train(config, data, run_dir, init, resume, overrides, progress, env)
+    finally:
+        if flush:
+            torch.set_flush_denormal(False)
+        if env.created_group and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) -> TrainResult:
+    config, data, init, latest = _resolve_run(config, data, run_dir, init, resume, overrides)
+    if init is not None:
+        config.model.init = init
+    micro = config.batch_size
+    if config.total_batch_size % (micro * env.world_size):
+        raise ConfigError(
+            f"total_batch_size {config.total_batch_size} is not a multiple of batch_size {micro} × "
+            f"{env.world_size} processes"
+        )
+    accumulation = config.total_batch_size // (micro * env.world_size)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    env.barrier()
+
+    sources = discover_sources(data, config.data)
+    robot = sources[0].kind == "robot"
+    if latest is not None and (run_dir / ckpt.CHECKPOINT_DIR).exists() and (run_dir / "split.json").is_file():
+        split = read_split(run_dir)
+    else:
+        split = make_split(sources, config.data.val_fraction, config.data.split_seed)
+    excluded = training_exclusions(sources, split, config.data.data_fraction, config.data.split_seed)
+
+    model, init_stats = build_model(config, config.model.init, run_dir)
+    statistics_path = run_dir / STATISTICS_FILE
+    if latest is not None and statistics_path.is_file():
+        statistics = Statistics.load(statistics_path)
+    elif config.data.statistics == "compute":
+        statistics = compute_statistics(sources, excluded)
+    elif config.data.statistics == "init":
+        if init_stats is None:
+            raise ConfigError("data.statistics=init, but the initial model has no statistics")
+        statistics = init_stats
+    else:
+        statistics = Statistics.load(config.data.statistics)
+    statistics.expect("robot" if robot else "human")
+
+    if env.is_main:
+        record = config.to_dict()
+        record["run"] = {
+            "data": [{"path": str(d.path.resolve()), "weight": d.weight} for d in data],
+            "init": config.model.init,
+            "world_size": env.world_size,
+            "accumulation": accumulation,
+        }
+        _write_json_atomic(run_dir / CONFIG_FILE, record)
+        write_split(run_dir, sources, split, config.data.split_seed)
+        statistics.save(statistics_path)
+    env.barrier()
+
+    # model setup
+    model.config.loss_type = config.model.loss_type or ("robot" if robot else "human")
+    model.config.repeated_diffusion_steps = config.model.repeated_diffusion_steps
+    model.config.embodiment = config.data.embodiment if robot else model.config.embodiment
+    if latest is not None:
+        load_weights_strict(model, ckpt.load_weights(latest / ckpt.WEIGHTS_FILE), latest)
+    set_trainable(model, config.model.freeze_option)
+    cuda = env.device.type == "cuda"
+    bf16 = config.precision == "bf16" or (config.precision == "auto" and cuda)
+    if bf16 and not cuda:
+        warnings.warn("bf16 autocast is CUDA only; this CPU run is fp32", stacklevel=2)
+    model.backbone.use_bf16 = bf16 and cuda
+    if config.gradient_checkpointing:
+        lm = model.backbone.model.language_model
+        if hasattr(lm, "activation_checkpointing_enable"):  # transformers >= 5.x
+            lm.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
+        else:
+            lm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    model.to(env.device).train()
+    processor = model.processor
+
+    strategy = config.strategy
+    if strategy == "auto":
+        strategy = "ddp" if env.world_size > 1 else "none"
+    if env.world_size == 1:
+        strategy = "none"
+    fsdp = strategy == "fsdp"
+    wrapped: torch.nn.Module = model
+    if strategy == "ddp":
+        wrapped = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[env.device.index] if cuda else None
+        )
+    elif fsdp:
+        _fsdp_wrap(model)
+
+    optimizer = make_optimizer(model, config.optim)
+    schedule = BackboneFreezeSchedule(optimizer, config.optim.llm_freeze_step)
+    start_step = 0
+    if latest is not None:
+        state = ckpt.read_state(latest)
+        opt_state = torch.load(latest / ckpt.OPTIMIZER_FILE, map_location="cpu", weights_only=True)
+        _load_optimizer(model, optimizer, opt_state, fsdp)
+        schedule.load_state_dict(state["schedule"])
+        start_step = int(state["step"])
+        rng_file = latest / f"rng-rank{env.rank}.pt"
+        if rng_file.is_file():
+            ckpt.set_rng_state(torch.load(rng_file, weights_only=True))
+    else:
+        torch.manual_seed(config.seed + env.rank)
+
+    # data
+    mixture = build_datasets(sources, excluded, statistics, config.data, seed=config.seed)
+    batches = MicroBatchSchedule(
+        mixture.sizes,
+        [s.weight for s in sources],
+        micro,
+        accumulation,
+        env.world_size,
+        env.rank,
+        seed=config.seed,
+    )
+    if latest is not None:
+        saved = state["sampler"]
+        if saved["steps_per_epoch"] != batches.steps_per_epoch or saved["seed"] != batches.sampler.seed:
+            raise TrainingError(
+                f"{latest}: the data changed since the checkpoint (steps per epoch "
+                f"{saved['steps_per_epoch']} then, {batches.steps_per_epoch} now)"
+            )
+    batches.set_step(start_step)
+    workers = config.data.num_workers
+    loader = DataLoader(
+        mixture,
+        batch_sampler=batches,
+        collate_fn=VLACollator(processor),
+        num_workers=workers,
+        multiprocessing_context="spawn" if workers > 0 else None,
+        persistent_workers=False,
+        pin_memory=cuda and workers > 0,
+        prefetch_factor=config.data.prefetch_factor if workers > 0 else None,
+    )
+
+    loggers = Loggers(run_dir, config.loggers, config.to_dict(), env.is_main)
+    losses: list[float] = []
+    bar = tqdm(
+        total=config.max_steps,
+        initial=start_step,
+        disable=not (progress and env.is_main),
+        desc="train",
+        unit="step",
+    )
+    last_saved = ckpt.latest_checkpoint(run_dir)
+
+    def save(step: int) -> Path:
+        nonlocal last_saved
+        msd, osd = _full_state(model, optimizer, fsdp)
+        tmp = ckpt.temp_dir(run_dir, step)
+        if env.is_main:
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+        env.barrier()
+        torch.save(ckpt.rng_state(), tmp / f"rng-rank{env.rank}.pt")
+        if env.is_main:
+            ckpt.save_weights(msd, tmp / ckpt.WEIGHTS_FILE)
+            torch.save(osd, tmp / ckpt.OPTIMIZER_FILE)
+        env.barrier()
+        path = ckpt.checkpoint_name(step)
+        if env.is_main:
+            state = {
+                "step": step,
+                "sampler": batches.position(step),
+                "schedule": schedule.state_dict(),
+                "world_size": env.world_size,
+                "accumulation": accumulation,
+            }
+            path = ckpt.finalize(run_dir, step, state, config.keep_checkpoints)
+        env.barrier()
+        last_saved = Path(run_dir) / ckpt.CHECKPOINT_DIR / ckpt.checkpoint_name(step)
+        return Path(path)
+
+    step = start_step
+    iterator = iter(loader)
+    try:
+        while step < config.max_steps:
+            schedule.apply(step)
+            t_start = time.perf_counter()
+            wait = 0.0
+            micro_losses = []
+            components: dict[str, float] = {}
+            for m in range(accumulation):
+                t_wait = time.perf_counter()
+                batch = next(iterator)
+                wait += time.perf_counter() - t_wait
+                batch = {
+                    k: v.to(env.device, non_blocking=True) if torch.is_tensor(v) else v
+                    for k, v in batch.items()
+                }
+                generator = torch.Generator(device=env.device).manual_seed(
+                    micro_batch_seed(config.seed, batches.micro_index(step, m))
+                )
+                sync = (
+                    wrapped.no_sync()
+                    if strategy == "ddp" and m < accumulation - 1
+                    else contextlib.nullcontext()
+                )
+                with sync:
+                    loss, parts = wrapped(batch, generator)
+                    (loss / accumulation).backward()
+                micro_losses.append(loss.detach().float())
+                for k, v in parts.items():
+                    components[k] = components.get(k, 0.0) + float(v.detach()) / accumulation
+            local = torch.stack(micro_losses).mean().reshape(1).to(env.device)
+            mean_loss = float(_all_mean(local, env).item())
+            if fsdp:
+                grad_norm = torch.nn.utils.clip_grad_norm_(
+                    [p for p in model.parameters() if p.requires_grad], config.optim.grad_clip
+                )
+                grad_norm = grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm
+            else:
+                grad_norm = torch.nn.utils.clip_grad_norm_(
+                    [p for p in model.parameters() if p.requires_grad], config.optim.grad_clip
+                )
+            grad_norm = float(grad_norm)
+            if not (math.isfinite(mean_loss) and math.isfinite(grad_norm)):
+                kept = (
+                    f"the last good checkpoint is {last_saved}" if last_saved else "no checkpoint was written"
+                )
+                raise TrainingError(
+                    f"non-finite {'loss' if not math.isfinite(mean_loss) else 'gradient norm'} at step "
+                    f"{step + 1} (loss {mean_loss}, grad norm {grad_norm}); stopping, {kept}"
+                )
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            step += 1
+            elapsed = time.perf_counter() - t_start
+            losses.append(mean_loss)
+            lrs = schedule.lrs()
+            if env.is_main and (step % config.log_steps == 0 or step == config.max_steps):
+                record = {
+                    "step": step,
+                    "loss": mean_loss,
+                    **{f"loss_{k}": v for k, v in components.items()},
+                    "lr_backbone": lrs.get("backbone", 0.0),
+                    "lr_action": lrs.get("action", 0.0),
+                    "grad_norm": grad_norm,
+                    "samples_per_s": config.total_batch_size / elapsed,
+                    "data_wait_s": wait,
+                    "step_time_s": elapsed,
+                    "epoch": batches.position(step - 1)["epoch"],
+                }
+                loggers.log(record)
+                bar.set_postfix(
+                    loss=f"{mean_loss:.4f}",
+                    lr_bb=f"{record['lr_backbone']:.1e}",
+                    lr_act=f"{record['lr_action']:.1e}",
+                    sps=f"{record['samples_per_s']:.1f}",
+                )
+            bar.update(1)
+            if step % config.save_steps == 0 and step < config.max_steps:
+                save(step)
+        if step > start_step or latest is None:
+            save(step)
+        model_dir = None
+        msd, _ = _full_state(model, None, fsdp)
+        if env.is_main:
+            if fsdp:
+                final = VLA.from_config(model.config, processor)
+                load_weights_strict(final, msd, "final model")
+            else:
+                final = model
+            model_dir = save_pretrained(final, run_dir / MODEL_DIR, statistics)
+        env.barrier()
+    finally:
+        bar.close()
+        loggers.close()
+        del iterator
+    return TrainResult(run_dir, model_dir, step, losses)
