@@ -5,19 +5,9 @@ from __future__ import annotations
 from dataclasses import replace
 
 from handvla.episodes.motion import hand_motion_maxima
-from handvla.episodes.records import SIDES, Episode, HandTrack
+from handvla.episodes.records import HAND_KEYS, SIDES, Episode, HandTrack
 
-PER_FRAME_HAND_FIELDS = (
-    "global_orient_camspace",
-    "global_orient_worldspace",
-    "hand_pose",
-    "transl_camspace",
-    "transl_worldspace",
-    "kept_frames",
-    "joints_camspace",
-    "joints_worldspace",
-    "wrist",
-)
+PER_FRAME_HAND_FIELDS = tuple(k for k in HAND_KEYS if k != "beta" and not k.startswith("max_"))
 
 
 def slice_track(track: HandTrack, start: int, end: int) -> HandTrack:
