@@ -144,7 +144,14 @@ class ColmapPoses:
             )  # fmt: skip
             pairing = pycolmap.SequentialPairingOptions()
             pairing.overlap = self.overlap
-            pycolmap.match_sequential(db, pairing_options=pairing, device=pycolmap.Device.cpu)
+            # one matching thread and a fixed seed: the RANSAC of the two-view geometries is then
+            # reproducible (with several threads the pairs draw from the generator in any order)
+            matching = pycolmap.FeatureMatchingOptions()
+            matching.num_threads = 1
+            pycolmap.set_random_seed(0)
+            pycolmap.match_sequential(
+                db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
+            )
             options = pycolmap.IncrementalPipelineOptions()
             options.num_threads = self.num_threads
             options.ba_refine_focal_length = K is None
