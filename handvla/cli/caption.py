@@ -7,19 +7,23 @@ from typing import Annotated
 
 import typer
 
-from handvla.cli.common import EXIT_ERROR, EXIT_INVALID, clean_errors
+from handvla.cli.common import (
+    EXIT_ERROR,
+    EXIT_INVALID,
+    VlmApiKey,
+    VlmBaseUrl,
+    VlmConfig,
+    VlmModel,
+    clean_errors,
+)
 
 
 def caption(
     dataset: Annotated[Path, typer.Argument(help="A dataset directory (with dataset.json).")],
-    vlm_base_url: Annotated[
-        str | None, typer.Option(help="OpenAI-compatible endpoint (or OPENAI_BASE_URL).")
-    ] = None,
-    vlm_model: Annotated[str | None, typer.Option(help="VLM model name (or HANDVLA_VLM_MODEL).")] = None,
-    vlm_api_key: Annotated[str | None, typer.Option(help="API key (or OPENAI_API_KEY).")] = None,
-    vlm_config: Annotated[
-        Path | None, typer.Option(help="A JSON/YAML file with base_url, model, api_key.")
-    ] = None,
+    vlm_base_url: VlmBaseUrl = None,
+    vlm_model: VlmModel = None,
+    vlm_api_key: VlmApiKey = None,
+    vlm_config: VlmConfig = None,
     cache_dir: Annotated[
         Path | None, typer.Option(help="Where replies are cached (default: DATASET/work/vlm-cache).")
     ] = None,

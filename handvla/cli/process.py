@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from handvla.cli.common import EXIT_INVALID, clean_errors
+from handvla.cli.common import EXIT_INVALID, VlmApiKey, VlmBaseUrl, VlmConfig, VlmModel, clean_errors
 
 EXAMPLE_CLIP_URL = "https://github.com/microsoft/VITRA/raw/main/data/examples/videos/03cc49c3-a7d1-445b-9a2a-545c4fae6843.mp4"
 
@@ -36,14 +36,10 @@ def process(
     fov_deg: Annotated[
         float | None, typer.Option(help="Horizontal FoV in degrees (instead of --intrinsics).")
     ] = None,
-    vlm_base_url: Annotated[
-        str | None, typer.Option(help="OpenAI-compatible endpoint (or OPENAI_BASE_URL).")
-    ] = None,
-    vlm_model: Annotated[str | None, typer.Option(help="VLM model name (or HANDVLA_VLM_MODEL).")] = None,
-    vlm_api_key: Annotated[str | None, typer.Option(help="API key (or OPENAI_API_KEY).")] = None,
-    vlm_config: Annotated[
-        Path | None, typer.Option(help="A JSON/YAML file with base_url, model, api_key.")
-    ] = None,
+    vlm_base_url: VlmBaseUrl = None,
+    vlm_model: VlmModel = None,
+    vlm_api_key: VlmApiKey = None,
+    vlm_config: VlmConfig = None,
 ) -> None:
     """Motion labeling -> segmentation -> captioning -> episodes, resumable; a manifest per video."""
     from handvla.labeling.caption.settings import resolve_vlm_settings
