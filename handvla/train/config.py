@@ -92,7 +92,9 @@ class OptimSection:
 @dataclass
 class TrainConfig:
     """Everything a run needs; ``batch_size`` is per device (micro batch), ``total_batch_size`` the
-    global batch of one optimiser step (gradient accumulation fills the gap)."""
+    global batch of one optimiser step (gradient accumulation fills the gap). ``eval_steps`` > 0: the
+    validation loss (`handvla.train.validation`, at most ``eval_samples`` frames of the
+    ``data.val_fraction`` split) every ``eval_steps`` steps and at the end, logged as ``val_loss``."""
 
     name: str = "custom"
     seed: int = 42
@@ -101,6 +103,8 @@ class TrainConfig:
     max_steps: int = 2_000_000
     save_steps: int = 5000
     log_steps: int = 1
+    eval_steps: int = 0
+    eval_samples: int = 256
     keep_checkpoints: int | None = None
     precision: Literal["auto", "bf16", "fp32"] = "auto"
     gradient_checkpointing: bool = True

@@ -53,6 +53,7 @@ from handvla.train.data import (
     write_split,
 )
 from handvla.train.optim import BackboneFreezeSchedule, make_optimizer, set_trainable
+from handvla.train.validation import build_validation_set, validation_loss
 
 CONFIG_FILE = "config.json"
 STATISTICS_FILE = "statistics.json"
@@ -206,11 +207,26 @@ def _load_optimizer(model, optimizer, state: dict, fsdp: bool) -> None:
 # ------------------------------------------------------------------ loggers
 
 
-class Loggers:
-    """``metrics.jsonl`` always (rank 0); TensorBoard / W&B when asked for and installed."""
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop the records after ``step`` (logged after the checkpoint a run resumes from)."""
+    if not path.is_file():
+        return
+    lines = [line for line in path.read_text().splitlines() if line.strip()]
+    kept = [line for line in lines if json.loads(line).get("step", 0) <= step]
+    if len(kept) != len(lines):
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("".join(line + "\n" for line in kept))
+        tmp.replace(path)
 
-    def __init__(self, run_dir: Path, names: list[str], config: dict, enabled: bool):
+
+class Loggers:
+    """``metrics.jsonl`` always (rank 0); TensorBoard / W&B when asked for and installed. A resumed
+    run (``resume_step``) first drops the records logged after its checkpoint, so none repeats."""
+
+    def __init__(self, run_dir: Path, names: list[str], config: dict, enabled: bool, resume_step: int = 0):
         self.enabled = enabled
+        if enabled and resume_step:
+            _truncate_metrics(run_dir / METRICS_FILE, resume_step)
         self.file = open(run_dir / METRICS_FILE, "a") if enabled else None
         self.tb = None
         self.wandb = None
@@ -444,11 +460,21 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
                 f"{saved['steps_per_epoch']} then, {batches.steps_per_epoch} now)"
             )
     batches.set_step(start_step)
+    validation = None
+    if config.eval_steps > 0:
+        validation = build_validation_set(
+            sources, split, statistics, config.data, config.eval_samples, config.seed
+        )
+        if validation is None and env.is_main:
+            warnings.warn(
+                "eval_steps is set but the run has no validation episodes (data.val_fraction)", stacklevel=2
+            )
     workers = config.data.num_workers
+    collator = VLACollator(processor)
     loader = DataLoader(
         mixture,
         batch_sampler=batches,
-        collate_fn=VLACollator(processor),
+        collate_fn=collator,
         num_workers=workers,
         multiprocessing_context="spawn" if workers > 0 else None,
         persistent_workers=False,
@@ -456,7 +482,7 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
         prefetch_factor=config.data.prefetch_factor if workers > 0 else None,
     )
 
-    loggers = Loggers(run_dir, config.loggers, config.to_dict(), env.is_main)
+    loggers = Loggers(run_dir, config.loggers, config.to_dict(), env.is_main, start_step)
     losses: list[float] = []
     bar = tqdm(
         total=config.max_steps,
@@ -551,7 +577,14 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
             elapsed = time.perf_counter() - t_start
             losses.append(mean_loss)
             lrs = schedule.lrs()
-            if env.is_main and (step % config.log_steps == 0 or step == config.max_steps):
+            val_loss = None
+            if validation is not None and (step % config.eval_steps == 0 or step == config.max_steps):
+                val_loss = validation_loss(
+                    model, validation, collator, micro, config.seed, env.device, env.rank, env.world_size
+                )
+            if env.is_main and (
+                step % config.log_steps == 0 or step == config.max_steps or val_loss is not None
+            ):
                 record = {
                     "step": step,
                     "loss": mean_loss,
@@ -563,6 +596,7 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
                     "data_wait_s": wait,
                     "step_time_s": elapsed,
                     "epoch": batches.position(step - 1)["epoch"],
+                    **({"val_loss": val_loss} if val_loss is not None else {}),
                 }
                 loggers.log(record)
                 bar.set_postfix(

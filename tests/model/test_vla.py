@@ -1,9 +1,9 @@
-import json
 import os
 
 import numpy as np
 import pytest
 import torch
+from official_release import write_official_release
 
 from handvla.model.checkpoints import (
     CheckpointError,
@@ -13,7 +13,6 @@ from handvla.model.checkpoints import (
     init_model,
     save_pretrained,
 )
-from handvla.model.key_layout import paligemma_v5_to_447
 
 INSTRUCTION = "Left hand: None. Right hand: Pick up the cup."
 
@@ -123,31 +122,8 @@ def test_training_forward_backward(tiny):
     assert model.backbone.model.language_model.layers[0].mlp.up_proj.weight.grad.abs().sum() > 0
 
 
-def _official_release(model, root):
-    """Write ``model`` in the official release layout (4.47 keys, plain .pt, configs/, statistics/)."""
-    (root / "configs").mkdir(parents=True)
-    (root / "checkpoints").mkdir()
-    (root / "statistics").mkdir()
-    state_dict = paligemma_v5_to_447(dict(model.state_dict()), prefix="backbone.")
-    torch.save(state_dict, root / "checkpoints" / "vitra-vla-3b.pt")
-    config = {
-        "vla_name": "VITRA_Paligemma",
-        "fwd_pred_next_n": 16,
-        "repeated_diffusion_steps": 8,
-        "loss_type": "human",
-        "action_model": {"model_type": "tiny", "token_size": 64, "action_dim": 192},
-        "vlm": {"pretrained_model_name_or_path": "google/paligemma2-3b-mix-224"},
-    }
-    (root / "configs" / "config.json").write_text(json.dumps(config))
-    identity_statistics().save(root / "statistics" / "dataset_statistics.json")
-    backbone = root.parent / "paligemma"
-    model.backbone.config.save_pretrained(str(backbone))
-    model.processor.save_pretrained(str(backbone))
-    return backbone
-
-
 def test_official_layout_checkpoint_imports_and_matches(tiny, tmp_path):
-    backbone = _official_release(tiny, tmp_path / "release")
+    backbone = write_official_release(tiny, tmp_path / "release")
     keys = torch.load(tmp_path / "release/checkpoints/vitra-vla-3b.pt", weights_only=True)
     assert "backbone.vision_tower.vision_model.embeddings.patch_embedding.weight" in keys
     assert "backbone.language_model.lm_head.weight" in keys and "act_model.net.z_embedder.uncondition" in keys
@@ -168,7 +144,7 @@ def test_official_layout_checkpoint_imports_and_matches(tiny, tmp_path):
 
 
 def test_import_refuses_bad_checkpoints(tiny, tmp_path):
-    backbone = _official_release(tiny, tmp_path / "release")
+    backbone = write_official_release(tiny, tmp_path / "release")
     pt = tmp_path / "release/checkpoints/vitra-vla-3b.pt"
     state_dict = torch.load(pt, weights_only=True)
     del state_dict["act_model.net.blocks.1.mlp.fc2.bias"]

@@ -1,4 +1,8 @@
-"""Run by the DDP / FSDP tests under ``torch.distributed.run``: train, write rank 0's losses."""
+"""Run by the DDP / FSDP tests under ``torch.distributed.run``: train, write rank 0's losses.
+
+``python ddp_worker.py DATA RUN OUT [key=value ...]`` starts a run; ``... OUT --resume [key=value ...]``
+continues the run in RUN (a fresh launch, as a user resumes a stopped job).
+"""
 
 import json
 import os
@@ -14,16 +18,9 @@ from handvla.train.trainer import train
 if __name__ == "__main__":
     torch.set_num_threads(1)
     data, run, out, *overrides = sys.argv[1:]
-    stop = [o for o in overrides if o.startswith("stop_at=")]  # train to N, then resume to max_steps
-    overrides = [o for o in overrides if o not in stop]
-    config = load_config("tiny", overrides)
-    if stop:
-        final = config.max_steps
-        config.max_steps = int(stop[0].split("=")[1])
-    losses = train(config, [DataSpec(Path(data))], Path(run), progress=False).losses
-    if stop:
-        losses += train(
-            None, [], Path(run), resume=True, overrides=[f"max_steps={final}"], progress=False
-        ).losses
+    if overrides[:1] == ["--resume"]:
+        result = train(None, [], Path(run), resume=True, overrides=overrides[1:], progress=False)
+    else:
+        result = train(load_config("tiny", overrides), [DataSpec(Path(data))], Path(run), progress=False)
     if int(os.environ.get("RANK", "0")) == 0:
-        Path(out).write_text(json.dumps(losses))
+        Path(out).write_text(json.dumps(result.losses))

@@ -1,5 +1,6 @@
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -7,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from official_release import write_official_release
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
@@ -147,6 +149,43 @@ def test_validation_split_is_seeded_and_episode_level(tmp_path):
     assert a == b and len(a["gen"]) == 2
 
 
+def test_validation_loss_on_the_held_out_episodes(tmp_path):
+    from handvla.data.collate import VLACollator
+    from handvla.train.data import discover_sources
+    from handvla.train.validation import build_validation_set, validation_loss
+
+    make_video_dataset(tmp_path / "d", num_episodes=4, num_frames=20)
+    cfg = _tiny("max_steps=4", "eval_steps=2", "eval_samples=6", "data.val_fraction=0.5")
+    train(cfg, [DataSpec(tmp_path / "d")], tmp_path / "r", progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "r/metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if "val_loss" in r] == [2, 4]
+    assert all(np.isfinite(r["val_loss"]) and r["val_loss"] > 0 for r in rows if "val_loss" in r)
+
+    model, stats = from_pretrained(tmp_path / "r/model")
+    sources = discover_sources([DataSpec(tmp_path / "d")], cfg.data)
+    split = read_split(tmp_path / "r")
+    held = build_validation_set(sources, split, stats, cfg.data, 6, seed=0)
+    assert len(held.items) == 6
+    index = sources[0].source.index
+    for _, i, _ in held.items:  # every frame is from a validation episode
+        episode = index.index_to_episode_id[index.index_frame_pair[held.mixture.datasets[0].indices[i], 0]]
+        assert str(episode) in split["gen"]
+    collator = VLACollator(model.processor)
+    model.train()
+    first = validation_loss(model, held, collator, 4, 0, torch.device("cpu"))
+    assert model.training  # restored after the eval-mode pass
+    assert validation_loss(model, held, collator, 4, 0, torch.device("cpu")) == first  # a fixed set and noise
+    assert build_validation_set(sources, {"gen": []}, stats, cfg.data, 6, seed=0) is None
+
+
+def test_resume_after_a_lost_checkpoint_logs_each_step_once(gen_dir, tmp_path):
+    train(_tiny("max_steps=4", "save_steps=2"), [DataSpec(gen_dir)], tmp_path / "r", progress=False)
+    shutil.rmtree(tmp_path / "r/checkpoints/step-00000004")  # the run died after logging steps 3-4
+    train(None, [], tmp_path / "r", resume=True, overrides=["max_steps=5"], progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "r/metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5]
+
+
 def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(gen_dir, tmp_path, monkeypatch):
     from handvla.model import vla
 
@@ -165,7 +204,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(gen_dir, tmp_path, 
 
 
 def _distributed(tmp_path, gen_dir, name, nproc, *overrides):
-    out = tmp_path / f"{name}.json"
+    out = tmp_path / f"{name}-{overrides[0]}.json"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}"]
     if nproc == 1:
@@ -176,21 +215,28 @@ def _distributed(tmp_path, gen_dir, name, nproc, *overrides):
     return json.loads(out.read_text())
 
 
-FSDP_RESUME_HANG = (
-    "known defect: an FSDP run stopped and resumed in the same two processes intermittently hangs in a "
-    "gloo collective (seen twice under load; the single-process resume and plain DDP/FSDP runs pass)"
-)
-
-
-@pytest.mark.parametrize(
-    "strategy", ["ddp", "fsdp", pytest.param("fsdp-resumed", marks=pytest.mark.skip(reason=FSDP_RESUME_HANG))]
-)
+@pytest.mark.parametrize("strategy", ["ddp", "fsdp", "fsdp-resumed"])
 def test_two_process_run_matches_one_process_with_the_same_global_batch(gen_dir, tmp_path, strategy):
-    common = ("max_steps=7", "batch_size=2", "total_batch_size=4", "save_steps=1000")  # freeze ends at 5
-    single = _distributed(tmp_path, gen_dir, "single", 1, *common)  # 2 accumulation steps
-    extra = ["strategy=fsdp", "stop_at=4"] if strategy == "fsdp-resumed" else [f"strategy={strategy}"]
-    multi = _distributed(tmp_path, gen_dir, strategy, 2, *common, *extra)
+    # the freeze ends at step 5; one of the two episodes is held out for the validation loss
+    common = (
+        "batch_size=2",
+        "total_batch_size=4",
+        "save_steps=1000",
+        "eval_steps=7",
+        "data.val_fraction=0.5",
+    )
+    single = _distributed(tmp_path, gen_dir, "single", 1, "max_steps=7", *common)  # 2 accumulation steps
+    if strategy == "fsdp-resumed":  # stopped at step 4, then resumed by a second launch
+        multi = _distributed(tmp_path, gen_dir, "fsdp", 2, "max_steps=4", *common, "strategy=fsdp")
+        multi += _distributed(tmp_path, gen_dir, "fsdp", 2, "--resume", "max_steps=7")
+    else:
+        multi = _distributed(tmp_path, gen_dir, strategy, 2, "max_steps=7", *common, f"strategy={strategy}")
+    assert len(multi) == 7
     np.testing.assert_allclose(multi, single, rtol=1e-4)
+    rows = [json.loads(line) for line in (tmp_path / strategy.split("-")[0] / "metrics.jsonl").open()]
+    assert [r["step"] for r in rows] == list(range(1, 8))
+    val = {r["step"]: r["val_loss"] for r in rows if "val_loss" in r}
+    assert set(val) == ({4, 7} if strategy == "fsdp-resumed" else {7}) and all(v > 0 for v in val.values())
 
 
 # ------------------------------------------------------------------ CLI and data layouts
@@ -235,17 +281,45 @@ def test_cli_mixture_of_two_dirs(gen_dir, tmp_path):
     assert set(read_split(tmp_path / "run")) == {"gen", "gen#2"}
 
 
-def test_robot_finetune_from_a_pretrained_model(gen_dir, tmp_path):
-    pre = train(_tiny("max_steps=2"), [DataSpec(gen_dir)], tmp_path / "pre", progress=False)
-    robot = tmp_path / "tele"
+def _tele_dir(root: Path) -> Path:
+    robot = root / "tele"
     robot.mkdir()
     for i in range(2):
         write_synthetic_tele_episode(robot / f"ep{i}.h5", T=24, seed=i)
         frames = [np.full((48, 64, 3), 5 * k, np.uint8) for k in range(24)]
         write_video(robot / f"ep{i}.mp4", frames, fps=30)
+    return robot
+
+
+def test_robot_finetune_from_a_pretrained_model(gen_dir, tmp_path):
+    pre = train(_tiny("max_steps=2"), [DataSpec(gen_dir)], tmp_path / "pre", progress=False)
+    robot = _tele_dir(tmp_path)
     cfg = _tiny("max_steps=3", "optim.llm_freeze_step=0", "model.repeated_diffusion_steps=2")
     run = train(cfg, [DataSpec(robot)], tmp_path / "ft", init=str(pre.model_dir), progress=False)
     assert np.isfinite(run.losses).all()
     model, stats = from_pretrained(run.model_dir)
     assert stats.kind == "robot" and model.config.loss_type == "robot" and model.config.embodiment == "xhand"
     assert stats.action_mean.shape == (36,) and not np.allclose(stats.action_std[18:], 1.0)
+
+
+def test_finetune_from_an_official_release_through_the_importer(gen_dir, tmp_path):
+    pre = train(_tiny("max_steps=1"), [DataSpec(gen_dir)], tmp_path / "pre", progress=False)
+    released, _ = from_pretrained(pre.model_dir)
+    backbone = write_official_release(released, tmp_path / "release")
+    result = CliRunner().invoke(
+        app,
+        [
+            "train", "--config", "tiny", "--data", str(_tele_dir(tmp_path)), "--out", str(tmp_path / "ft"),
+            "--init", str(tmp_path / "release"), f"model.backbone={backbone}", "max_steps=2",
+            "optim.llm_freeze_step=0", "save_steps=1000",
+        ],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "ft/imported/model.safetensors").is_file()  # the release went through the importer
+    imported = from_pretrained(tmp_path / "ft/imported")[0].state_dict()
+    assert imported.keys() == released.state_dict().keys()
+    for name, value in released.state_dict().items():
+        torch.testing.assert_close(imported[name], value, rtol=0, atol=0, msg=name)
+    model, stats = from_pretrained(tmp_path / "ft/model")
+    assert stats.kind == "robot" and model.config.loss_type == "robot"
+    assert json.loads((tmp_path / "ft/config.json").read_text())["run"]["init"] == str(tmp_path / "release")
