@@ -160,3 +160,14 @@ def test_killed_run_resumes_without_redoing_finished_videos(tmp_path, vlm_server
     files = DatasetDir.open(out).episode_files()
     assert {read_episode(f).video_name for f in files} == {"clip0", "clip1"}
     assert all(read_episode(f).caption_status is None for f in files)
+
+
+@pytest.mark.slow
+def test_training_runs_on_the_process_output(real_run, tmp_path):
+    run = tmp_path / "run"
+    args = ["train", "--config", "tiny", "--data", str(real_run.out), "--out", str(run), "max_steps=2"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert (run / "model" / "model.safetensors").is_file() and (run / "split.json").is_file()
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2] and all(np.isfinite(r["loss"]) for r in rows)
