@@ -33,6 +33,9 @@ def serve(
     cfg_scale: Annotated[float, typer.Option(help="Classifier-free guidance scale (<= 1 disables).")] = 5.0,
     max_message_mb: Annotated[float, typer.Option(help="Largest accepted request (MiB).")] = 16.0,
     workers: Annotated[int, typer.Option(help="Inference threads (requests beyond queue).")] = 1,
+    max_connections: Annotated[
+        int, typer.Option(help="Clients connected at once (one more is answered 503).")
+    ] = 64,
 ) -> None:
     """Serve a model over openpi's websocket + msgpack-numpy protocol (GET /healthz for liveness)."""
     from handvla.inference.predictor import Predictor
@@ -50,6 +53,7 @@ def serve(
             token=token,
             max_message_bytes=int(max_message_mb * (1 << 20)),
             workers=workers,
+            max_connections=max_connections,
         )
         server = PolicyServer(predictor, config)
     if host not in ("127.0.0.1", "localhost", "::1") and token is None:

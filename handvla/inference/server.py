@@ -17,7 +17,9 @@ text frame ``"error: ..."`` and the connection stays open (openpi clients raise 
 ``GET /healthz`` answers ``OK``. The server binds to 127.0.0.1 unless told otherwise; with a token,
 the websocket handshake must carry ``Authorization: Api-Key <token>`` (what openpi clients send).
 Inference runs in a worker thread pool (one worker by default: requests queue), so the event loop
-keeps serving other clients while the model runs.
+keeps serving other clients while the model runs. At most ``max_connections`` clients are connected
+at once; the handshake of one more is answered ``503 Service Unavailable`` (the health check is
+always answered).
 """
 
 from __future__ import annotations
@@ -53,13 +55,15 @@ DEFAULT_MAX_MESSAGE_BYTES = 16 << 20
 @dataclass
 class ServerConfig:
     """``max_message_bytes``: larger requests get an error reply (the connection stays open);
-    frames above ``4 x`` that close the connection (websocket 1009) so memory stays bounded."""
+    frames above ``4 x`` that close the connection (websocket 1009) so memory stays bounded.
+    ``max_connections``: clients connected at once (each holds up to one request in memory)."""
 
     host: str = "127.0.0.1"
     port: int = 8000
     token: str | None = None
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
     workers: int = 1
+    max_connections: int = 64
 
 
 def observation_spec(predictor: Predictor) -> dict[str, Any]:
@@ -147,6 +151,7 @@ class PolicyServer:
         self.port: int | None = None
         self.requests = 0
         self.errors = 0
+        self.connections = 0
 
     # -- HTTP side: health check and authentication -------------------------------------------
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
@@ -157,6 +162,11 @@ class PolicyServer:
             expected = f"Api-Key {self.config.token}"
             if not hmac.compare_digest(given.encode(), expected.encode()):
                 return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
+        if self.connections >= self.config.max_connections:
+            return connection.respond(
+                http.HTTPStatus.SERVICE_UNAVAILABLE,
+                f"server busy: {self.connections} clients connected (limit {self.config.max_connections})\n",
+            )
         return None
 
     # -- websocket side -----------------------------------------------------------------------
@@ -172,6 +182,7 @@ class PolicyServer:
     async def _handler(self, ws: ServerConnection) -> None:
         loop = asyncio.get_running_loop()
         prev_total_ms: float | None = None
+        self.connections += 1
         try:
             await ws.send(self._packed_metadata)
             async for message in ws:
@@ -210,6 +221,8 @@ class PolicyServer:
                 prev_total_ms = (time.monotonic() - start) * 1000.0
         except ConnectionClosed:
             pass
+        finally:
+            self.connections -= 1
 
     async def _open(self) -> Server:
         server = await serve(

@@ -1,4 +1,5 @@
 import concurrent.futures
+import time
 import urllib.error
 import urllib.request
 
@@ -122,6 +123,26 @@ def test_several_clients_at_once(server):
         results = list(pool.map(work, [1, 1, 2, 3]))
     np.testing.assert_array_equal(results[0][0], results[1][2])  # same seed, same answer
     assert all(len(r) == 3 for r in results)
+
+
+def test_connection_limit(tiny_model_dir):
+    predictor = Predictor.from_pretrained(tiny_model_dir, num_ddim_steps=2)
+    with PolicyServer(predictor, ServerConfig(port=0, max_connections=2)) as srv:
+        first, second = PolicyClient("127.0.0.1", srv.port), PolicyClient("127.0.0.1", srv.port)
+        with pytest.raises(InvalidStatus) as err:
+            PolicyClient("127.0.0.1", srv.port)
+        assert err.value.response.status_code == 503 and b"limit 2" in err.value.response.body
+        with urllib.request.urlopen(f"http://127.0.0.1:{srv.port}/healthz", timeout=5) as resp:
+            assert resp.status == 200  # the health check is answered when full
+        assert first.infer(_obs())["actions"].shape == (1, 16, 102)
+        first.close()
+        for _ in range(100):  # the server sees the close a moment later
+            if srv.connections < 2:
+                break
+            time.sleep(0.05)
+        with PolicyClient("127.0.0.1", srv.port) as third:
+            assert third.infer(_obs())["actions"].shape == (1, 16, 102)
+        second.close()
 
 
 def test_binds_to_localhost_by_default():
