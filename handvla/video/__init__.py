@@ -1,7 +1,7 @@
 """Video I/O: random frame access by index, the official video naming rules, and a small encoder."""
 
 from handvla.video.errors import VideoError
-from handvla.video.index import FrameIndex
+from handvla.video.index import StreamIndex
 from handvla.video.naming import (
     OFFICIAL_VIDEO_RULES,
     dataset_prefix,
@@ -9,13 +9,13 @@ from handvla.video.naming import (
     video_file_name,
 )
 from handvla.video.pattern import counter_frame, read_counter
-from handvla.video.reader import ReaderStats, VideoInfo, VideoReader, scan_frame_index
+from handvla.video.reader import ReaderStats, VideoInfo, VideoReader, scan_stream_index
 from handvla.video.writer import VideoWriter, write_video
 
 __all__ = [
     "OFFICIAL_VIDEO_RULES",
-    "FrameIndex",
     "ReaderStats",
+    "StreamIndex",
     "VideoError",
     "VideoInfo",
     "VideoReader",
@@ -24,7 +24,7 @@ __all__ = [
     "dataset_prefix",
     "read_counter",
     "resolve_video_frame",
-    "scan_frame_index",
+    "scan_stream_index",
     "video_file_name",
     "write_video",
 ]

@@ -35,7 +35,7 @@ class PacketInfo:
 
 
 @dataclass(frozen=True, eq=False)
-class FrameIndex:
+class StreamIndex:
     """Frame index ↔ timestamp map and keyframe positions of one video stream.
 
     * ``pts`` ``(N,)`` int64, ascending: presentation timestamp of frame ``i`` (stream ``time_base``
@@ -92,8 +92,8 @@ def index_from_packets(
     time_base: Fraction | None,
     declared_frames: int = 0,
     path: str = "<video>",
-) -> FrameIndex:
-    """Build a `FrameIndex` from the packets of one stream in demux (decode) order.
+) -> StreamIndex:
+    """Build a `StreamIndex` from the packets of one stream in demux (decode) order.
 
     Packets flagged ``is_discard`` (dropped by the decoder, e.g. cut by an edit list) are left out.
     Raises `VideoError` naming ``path`` when the stream has no packets or has fewer packets than the
@@ -115,7 +115,7 @@ def index_from_packets(
     pts_list = [p.pts for p in kept]
     if any(p is None for p in pts_list) or len(set(pts_list)) != len(pts_list):
         empty = np.zeros(1, dtype=np.int64)
-        return FrameIndex(
+        return StreamIndex(
             num_frames=len(kept),
             pts=None,
             keyframes=empty,
@@ -136,7 +136,7 @@ def index_from_packets(
         first = kept[0]
         key_pairs.insert(0, (0, int(first.dts) if first.dts is not None else int(pts[0])))
     end_pts = max(int(p.pts) + int(p.duration or 0) for p in kept)
-    return FrameIndex(
+    return StreamIndex(
         num_frames=len(kept),
         pts=pts,
         keyframes=np.asarray([k for k, _ in key_pairs], dtype=np.int64),

@@ -4,7 +4,7 @@
 (0-based, as decord and the official VITRA loader count ``video_decode_frame[f]``), as an RGB uint8
 ``(H, W, 3)`` C-contiguous array.
 
-How it works: the first access demuxes the whole stream once (no decoding) into a `FrameIndex`
+How it works: the first access demuxes the whole stream once (no decoding) into a `StreamIndex`
 (frame index → pts, keyframe positions). ``frame(i)`` then seeks to the last keyframe at or before
 ``i`` and decodes forward to ``i``; a later request further on in the same GOP (or in the next one
 before its keyframe is needed) continues decoding without seeking, so sequential reads never seek.
@@ -34,7 +34,7 @@ import av
 import numpy as np
 
 from handvla.video.errors import VideoError
-from handvla.video.index import FrameIndex, PacketInfo, index_from_packets
+from handvla.video.index import PacketInfo, StreamIndex, index_from_packets
 
 # Errors that a retry (reopening the file) might cure: everything PyAV/FFmpeg or the OS raises.
 _RETRYABLE = (av.FFmpegError, OSError, EOFError, RuntimeError)
@@ -121,8 +121,8 @@ def _open_video(path: Path) -> tuple[Any, Any]:
     return container, container.streams.video[0]
 
 
-def scan_frame_index(path: str | Path) -> FrameIndex:
-    """Demux every packet of the first video stream of ``path`` (no decoding) into a `FrameIndex`."""
+def scan_stream_index(path: str | Path) -> StreamIndex:
+    """Demux every packet of the first video stream of ``path`` (no decoding) into a `StreamIndex`."""
     path = Path(path)
     _check_path(path)
     container, stream = _open_video(path)
@@ -182,7 +182,7 @@ class VideoReader:
         self.apply_rotation = bool(apply_rotation)
         self.interpolation = interpolation
         self.stats = ReaderStats()
-        self._index: FrameIndex | None = None
+        self._index: StreamIndex | None = None
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
         self._container: Any = None
         self._stream: Any = None
@@ -238,10 +238,10 @@ class VideoReader:
     # ------------------------------------------------------------------ metadata
 
     @property
-    def index(self) -> FrameIndex:
+    def index(self) -> StreamIndex:
         """The frame index (built on first use by demuxing the whole stream once)."""
         if self._index is None:
-            self._index = self._with_retries("indexing", lambda: scan_frame_index(self.path))
+            self._index = self._with_retries("indexing", lambda: scan_stream_index(self.path))
         return self._index
 
     @property
