@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from handvla.actions.human import hand_window, human_labels
+from handvla.episodes.npy_io import read_episode_dict
 from handvla.geometry import axis_angle_to_matrix, make_se3, matrix_to_euler_xyz, random_rotations
 
 
@@ -87,7 +88,7 @@ def test_sub_hand_range_limits_its_window():
 
 
 def test_official_example_worked_values(example_episode_path):
-    raw = np.load(example_episode_path, allow_pickle=True).item()
+    raw = read_episode_dict(example_episode_path)
     labels = human_labels(0, raw["extrinsics"], raw, {"left": (0, 24), "right": (0, 24)})
     np.testing.assert_array_equal(labels.state_mask, [False, True])
     np.testing.assert_allclose(labels.state[61:64], [0.30189, 0.31510, 0.36067], atol=1e-5)
@@ -100,7 +101,7 @@ def test_official_example_worked_values(example_episode_path):
 
 @pytest.mark.parametrize("frame", [0, 9, 23])
 def test_example_properties_hold_at_any_frame(example_episode_path, frame):
-    raw = np.load(example_episode_path, allow_pickle=True).item()
+    raw = read_episode_dict(example_episode_path)
     labels = human_labels(frame, raw["extrinsics"], raw, {"left": (0, 24), "right": (0, 24)})
     # the summed translation deltas reach the camera-frame wrist of the last valid frame
     valid = labels.action_mask[:, 1]
