@@ -42,7 +42,8 @@ def predict(
     mano: Annotated[
         Path | None,
         typer.Option(
-            help="MANO_RIGHT.pkl / .npz for the fingertips (default $HANDVLA_MANO; else a skeleton)."
+            help="MANO_RIGHT.pkl / .npz: fingertips and hand meshes in the pictures "
+            "(default $HANDVLA_MANO; else a skeleton and no mesh)."
         ),
     ] = None,
     fps: Annotated[float, typer.Option(help="Frame rate of the MP4.")] = 8.0,
@@ -65,7 +66,8 @@ def predict(
     pred = result.prediction
     typer.echo(
         f"{pred.actions.shape[0]} samples x {pred.actions.shape[1] + 1} poses for "
-        f"{', '.join(pred.trajectories)} (FoV {result.fov_source}, keypoints: {result.keypoint_source})"
+        f"{', '.join(pred.trajectories)} (FoV {result.fov_source}, keypoints: {result.keypoint_source}"
+        f"{', meshes drawn' if result.meshes else ''})"
     )
     for kind, path in result.files.items():
         typer.echo(f"  {kind}: {path}")

@@ -1,6 +1,9 @@
 """Single-image prediction as the official ``inference_human_prediction.py`` (spec §6), minus its GPU
 hand reconstruction: image + hand state -> K sampled chunks -> 17 absolute poses per hand per sample
-(camera frame) -> NPZ + JSON + a picture and an MP4 of the predicted wrist / fingertip paths.
+(camera frame) -> NPZ + JSON + a picture and an MP4 of the predicted wrist / fingertip paths, with the
+MANO hand meshes when a MANO file is configured (``mano_path``, else ``$HANDVLA_MANO``; without one the
+keypoints come from the calibrated skeleton and no mesh is drawn): the panels show the mesh of each
+sample's last pose, the MP4 the mesh of every step (`handvla.viz.trajectories.render_samples`).
 
 Hand state: the official ``<image stem>.npy`` format (`handvla.inference.state_file`), or estimated
 from the (EXIF-transposed) image by the CPU hand backend,
@@ -69,6 +72,7 @@ class SingleImageResult:
     fov_source: str
     keypoints: dict[str, np.ndarray]
     keypoint_source: str
+    meshes: bool = False
     files: dict[str, Path] = field(default_factory=dict)
 
 
@@ -99,7 +103,8 @@ def predict_single_image(
     video: bool = True,
 ) -> SingleImageResult:
     """Run the whole single-image pipeline and write ``prediction.npz``, ``prediction.json``,
-    ``trajectories.png`` and (``video``) ``trajectories.mp4`` into ``out_dir``."""
+    ``trajectories.png`` and (``video``) ``trajectories.mp4`` into ``out_dir`` (with hand meshes when
+    ``mano_path`` or ``$HANDVLA_MANO`` names a MANO file)."""
     from handvla.video.writer import write_video
     from handvla.viz.trajectories import KeypointModel, render_samples
 
@@ -146,7 +151,13 @@ def predict_single_image(
     render = resize_short_side(image, min(RENDER_SHORT_SIDE, min(image.size)))
     w, h = render.size
     K = intrinsics_from_fov(float(fov[0]), (h, w))
-    picture, frames = render_samples(np.asarray(render), keypoints, K)
+    vertices = faces = None
+    if kp_model.mano is not None:
+        vertices = {
+            side: kp_model.vertices(traj, side, betas[side]) for side, traj in prediction.trajectories.items()
+        }
+        faces = {side: kp_model.faces(side) for side in prediction.trajectories}
+    picture, frames = render_samples(np.asarray(render), keypoints, K, vertices, faces)
     files = {
         "npz": out_dir / "prediction.npz",
         "json": out_dir / "prediction.json",
@@ -176,6 +187,7 @@ def predict_single_image(
         "fov_source": fov_source,
         "active_hands": [side for side, m in zip(SIDES, prediction.hand_mask, strict=True) if m],
         "keypoints": kp_model.source,
+        "meshes": vertices is not None,
         "seed": seed,
         "num_ddim_steps": predictor.num_ddim_steps,
         "cfg_scale": predictor.cfg_scale,
@@ -184,4 +196,6 @@ def predict_single_image(
     Image.fromarray(picture).save(files["png"])
     if video:
         files["mp4"] = write_video(out_dir / "trajectories.mp4", frames, fps=fps)
-    return SingleImageResult(prediction, fov, fov_source, keypoints, kp_model.source, files)
+    return SingleImageResult(
+        prediction, fov, fov_source, keypoints, kp_model.source, vertices is not None, files
+    )

@@ -13,7 +13,9 @@ a server that may be unreachable. `hand_landmarker_model` resolves it in this or
 
 **Handedness.** On non-mirrored video the Tasks API labels the subject's hands correctly (measured on
 the VITRA example: the right hand is "Right" on every frame), so frames are not flipped. When two hands
-carry the same label in one frame the higher-scoring one is kept; identities are the sides.
+carry the same label in one frame the higher-scoring one is kept; identities are the sides. Single
+images (`detect_image`) also vote with the mirrored image (`handvla.perception.handedness`); video
+frames do not.
 
 **Thresholds.** Detection / presence / tracking confidence 0.3: 20/25 right-hand frames on the example
 against 16/25 at 0.5; the rare extra hand it adds is removed later as a short track island.
@@ -30,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handvla.perception.handedness import mirror_vote as vote_with_mirror
 from handvla.perception.protocols import HandDetections, HandObservation
 
 MODEL_NAME = "hand_landmarker.task"
@@ -146,32 +149,49 @@ class MediaPipeHands:
         return HandDetections(frames=out, image_size=(int(size[0]), int(size[1])))
 
 
-def _observations(result, size: tuple[int, int]) -> dict[str, HandObservation]:
+def _hands(result, size: tuple[int, int]) -> list[HandObservation]:
     h, w = size
-    found: dict[str, HandObservation] = {}
+    hands = []
     for lms, world, hd in zip(
         result.hand_landmarks, result.hand_world_landmarks, result.handedness, strict=True
     ):
         cat = hd[0]
-        side = "right" if cat.category_name.lower().startswith("r") else "left"
         pts = np.array([[p.x * w, p.y * h, p.z * w] for p in lms], dtype=np.float64)
-        obs = HandObservation(
-            side=side,
-            score=float(cat.score),
-            keypoints_2d=pts[:, :2],
-            keypoints_z=pts[:, 2],
-            world=np.array([[p.x, p.y, p.z] for p in world], dtype=np.float64),
+        hands.append(
+            HandObservation(
+                side="right" if cat.category_name.lower().startswith("r") else "left",
+                score=float(cat.score),
+                keypoints_2d=pts[:, :2],
+                keypoints_z=pts[:, 2],
+                world=np.array([[p.x, p.y, p.z] for p in world], dtype=np.float64),
+            )
         )
-        if side not in found or obs.score > found[side].score:
-            found[side] = obs
+    return hands
+
+
+def _one_per_side(hands: list[HandObservation]) -> dict[str, HandObservation]:
+    found: dict[str, HandObservation] = {}
+    for obs in hands:
+        if obs.side not in found or obs.score > found[obs.side].score:
+            found[obs.side] = obs
     return found
 
 
+def _observations(result, size: tuple[int, int]) -> dict[str, HandObservation]:
+    return _one_per_side(_hands(result, size))
+
+
 def detect_image(
-    image_rgb: np.ndarray, model_path: str | Path | None = None, confidence: float = 0.3, num_hands: int = 2
+    image_rgb: np.ndarray,
+    model_path: str | Path | None = None,
+    confidence: float = 0.3,
+    num_hands: int = 2,
+    mirror_vote: bool = True,
 ) -> dict[str, HandObservation]:
     """Hands in one RGB ``(H, W, 3)`` uint8 image with HandLandmarker in IMAGE mode (no tracking),
-    one `HandObservation` per side (the higher-scoring one when two carry the same label)."""
+    one `HandObservation` per side (the higher-scoring one when two carry the same side). With
+    ``mirror_vote`` the sides are decided together with the detections in the mirrored image
+    (`handvla.perception.handedness.mirror_vote`)."""
     try:
         import mediapipe as mp
         from mediapipe.tasks.python import BaseOptions, vision
@@ -187,9 +207,14 @@ def detect_image(
         min_hand_detection_confidence=float(confidence),
         min_hand_presence_confidence=float(confidence),
     )
+    size = image_rgb.shape[:2]
     landmarker = vision.HandLandmarker.create_from_options(options)
     try:
-        result = landmarker.detect(mp.Image(image_format=mp.ImageFormat.SRGB, data=image_rgb))
+        hands = _hands(landmarker.detect(mp.Image(image_format=mp.ImageFormat.SRGB, data=image_rgb)), size)
+        if mirror_vote and hands:
+            mirrored = np.ascontiguousarray(image_rgb[:, ::-1])
+            result = landmarker.detect(mp.Image(image_format=mp.ImageFormat.SRGB, data=mirrored))
+            hands = vote_with_mirror(hands, _hands(result, size), size[1])
     finally:
         landmarker.close()
-    return _observations(result, image_rgb.shape[:2])
+    return _one_per_side(hands)

@@ -10,7 +10,9 @@
 Steps, all with the CPU components of the video pipeline:
 
 1. **Hands**: MediaPipe Tasks HandLandmarker in IMAGE mode (`mediapipe_hands.detect_image`); on
-   non-mirrored images its handedness is the subject's, so the image is not flipped.
+   non-mirrored images its handedness is the subject's. Each hand's side is voted with the detection
+   in the horizontally mirrored image (`handvla.perception.handedness.mirror_vote`), which recovers
+   hands the image alone gives the other hand's label.
 2. **Camera**: ``fov_x_deg`` when given, else `DEFAULT_FOV_X_DEG` = 60° horizontal (the static-camera
    default of `handvla.perception.intrinsics`; single-image self-calibration is not available on CPU),
    square pixels, principal point at the centre of the image as passed (i.e. after any EXIF transpose).
@@ -30,7 +32,7 @@ No hand found raises `NoHandError`.
 0002.jpg (right hand) wrist 9.7 px from the reference's projected ``transl``, ``global_orient`` 5.8° off,
 depth 0.61 m against 0.46 m; 0001.jpg (left hand) wrist 91 px off (MediaPipe's wrist is at the visible
 wrist crease, the reference ~3 cm down the forearm) and the hand is labelled "Right" by MediaPipe
-(score 0.98), so it comes out as a right hand: handedness on a single image is MediaPipe's, unchecked.
+(0.985; the mirror vote leaves it "Right" at 0.76), so it comes out as a right hand.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Pictures of predicted hand trajectories: wrist and fingertip paths projected onto the image.
+"""Pictures of predicted hand trajectories: wrist and fingertip paths projected onto the image, and the
+MANO hand meshes when a MANO model file is given.
 
 Keypoints come from the integrated poses (`handvla.actions.trajectory.HandTrajectory`) through either
 the MANO layer (when a MANO model file is given) or, without MANO, a `HandSkeleton` with the rest bone
@@ -6,6 +7,11 @@ lengths measured on the VITRA example (`handvla.hands.synthetic.synthetic_rest_s
 pictures need no licensed data. Everything is in the observation camera frame (x right, y down,
 z forward), projected with the pinhole ``K`` of the official renderer (``f = W / (2 tan(fov_x / 2))``,
 principal point at the centre).
+
+With MANO, `render_samples` also draws the shaded hand meshes (`handvla.viz.mesh`, left and right in
+their side colours): in the summary panels the mesh of the LAST pose (where the chunk ends) under the
+full paths, in the video frames the mesh of the current pose (in place of the skeleton) under the paths
+so far.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -22,6 +29,10 @@ from handvla.geometry import project
 from handvla.hands import HandSkeleton
 from handvla.hands.joints import MANO_PARENTS, MANO_TIP_PARENTS, OPENPOSE_PARENTS
 from handvla.hands.synthetic import synthetic_rest_skeleton
+from handvla.viz.mesh import Mesh, draw_meshes
+
+if TYPE_CHECKING:
+    from handvla.hands import ManoLayer, ManoOutput
 
 WRIST = 0
 FINGERTIPS = (4, 8, 12, 16, 20)  # OpenPose: thumb, index, middle, ring, pinky
@@ -40,7 +51,8 @@ def default_skeleton() -> HandSkeleton:
 
 
 class KeypointModel:
-    """21 OpenPose-order keypoints of posed hands, from MANO (``mano_path``) or `default_skeleton`."""
+    """21 OpenPose-order keypoints of posed hands, from MANO (``mano_path``) or `default_skeleton`;
+    with MANO also the 778 mesh vertices."""
 
     def __init__(self, mano_path: str | Path | None = None):
         self.mano = None
@@ -49,31 +61,60 @@ class KeypointModel:
 
             self.mano = load_mano_model(mano_path)
         self.skeleton = default_skeleton()
+        self._layers: dict[str, ManoLayer] = {}
 
     @property
     def source(self) -> str:
         return "mano" if self.mano is not None else "skeleton"
 
+    def _layer(self, side: str) -> ManoLayer:
+        import torch
+
+        from handvla.hands import ManoLayer
+
+        if side not in self._layers:
+            self._layers[side] = ManoLayer(self.mano, side=side, dtype=torch.float64)
+        return self._layers[side]
+
+    def _posed_mano(self, traj: HandTrajectory, side: str, betas: np.ndarray | None) -> ManoOutput:
+        import torch
+
+        rot = torch.as_tensor(traj.rot.reshape(-1, 3, 3))
+        b = None if betas is None else torch.as_tensor(np.broadcast_to(betas, (len(rot), 10)).copy())
+        with torch.no_grad():
+            return self._layer(side)(
+                b,
+                rot,
+                torch.as_tensor(traj.hand_pose.reshape(-1, 15, 3, 3)),
+                torch.as_tensor(traj.transl.reshape(-1, 3)),
+            )
+
     def keypoints(self, traj: HandTrajectory, side: str, betas: np.ndarray | None = None) -> np.ndarray:
         """``(..., P, 21, 3)`` camera-frame keypoints of every pose of ``traj``."""
         lead = traj.transl.shape[:-1]
-        rot = traj.rot.reshape(-1, 3, 3)
-        pose = traj.hand_pose.reshape(-1, 15, 3, 3)
-        wrist = traj.transl.reshape(-1, 3)
         if self.mano is None:
-            out = self.skeleton.forward(rot, pose, wrist, side=side)
+            out = self.skeleton.forward(
+                traj.rot.reshape(-1, 3, 3),
+                traj.hand_pose.reshape(-1, 15, 3, 3),
+                traj.transl.reshape(-1, 3),
+                side=side,
+            )
         else:
-            import torch
-
-            from handvla.hands import ManoLayer
-
-            layer = ManoLayer(self.mano, side=side, dtype=torch.float64)
-            b = None if betas is None else torch.as_tensor(np.broadcast_to(betas, (len(rot), 10)).copy())
-            with torch.no_grad():
-                out = layer(
-                    b, torch.as_tensor(rot), torch.as_tensor(pose), torch.as_tensor(wrist)
-                ).joints.numpy()
+            out = self._posed_mano(traj, side, betas).joints.numpy()
         return out.reshape(*lead, 21, 3)
+
+    def vertices(self, traj: HandTrajectory, side: str, betas: np.ndarray | None = None) -> np.ndarray:
+        """``(..., P, 778, 3)`` camera-frame MANO vertices of every pose of ``traj`` (needs MANO)."""
+        if self.mano is None:
+            raise ValueError("hand meshes need a MANO model file")
+        out = self._posed_mano(traj, side, betas).vertices.numpy()
+        return out.reshape(*traj.transl.shape[:-1], out.shape[-2], 3)
+
+    def faces(self, side: str) -> np.ndarray:
+        """``(1538, 3)`` triangles of ``side``'s mesh, wound outward (needs MANO)."""
+        if self.mano is None:
+            raise ValueError("hand meshes need a MANO model file")
+        return self._layer(side).faces.numpy()
 
 
 def _pixels(points: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -143,24 +184,40 @@ def grid(panels: Sequence[np.ndarray]) -> np.ndarray:
     return out
 
 
+def _meshes(vertices: dict[str, np.ndarray], faces: dict[str, np.ndarray], i: int, k: int) -> list[Mesh]:
+    return [Mesh(v[i, k], faces[side], SIDE_COLOURS[side]) for side, v in vertices.items()]
+
+
 def render_samples(
-    image: np.ndarray, keypoints: dict[str, np.ndarray], K: np.ndarray
+    image: np.ndarray,
+    keypoints: dict[str, np.ndarray],
+    K: np.ndarray,
+    vertices: dict[str, np.ndarray] | None = None,
+    faces: dict[str, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, list[np.ndarray]]:
     """The summary picture (one panel per sample, full paths) and the video frames (pose k of every
-    sample with its path so far, tiled the same way). ``keypoints[side]`` ``(S, P, 21, 3)``."""
+    sample with its path so far, tiled the same way). ``keypoints[side]`` ``(S, P, 21, 3)``; with
+    ``vertices[side]`` ``(S, P, V, 3)`` and ``faces[side]`` ``(F, 3)`` the hand meshes are drawn too
+    (the last pose in the panels, pose k in frame k; module docstring)."""
     samples = next(iter(keypoints.values())).shape[0]
     poses = next(iter(keypoints.values())).shape[1]
-    panels = [
-        label(draw_paths(image, {s: v[i] for s, v in keypoints.items()}, K), f"sample {i}")
-        for i in range(samples)
-    ]
+    if (vertices is None) != (faces is None):
+        raise ValueError("give both vertices and faces, or neither")
+    panels = []
+    for i in range(samples):
+        canvas = image if vertices is None else draw_meshes(image, _meshes(vertices, faces, i, poses - 1), K)
+        panels.append(label(draw_paths(canvas, {s: v[i] for s, v in keypoints.items()}, K), f"sample {i}"))
     frames = []
     for k in range(poses):
         tiles = []
         for i in range(samples):
-            canvas = draw_paths(image, {s: v[i] for s, v in keypoints.items()}, K, upto=k)
-            for side, v in keypoints.items():
-                canvas = draw_hand(canvas, v[i, k], K, SIDE_COLOURS[side])
+            if vertices is None:
+                canvas = draw_paths(image, {s: v[i] for s, v in keypoints.items()}, K, upto=k)
+                for side, v in keypoints.items():
+                    canvas = draw_hand(canvas, v[i, k], K, SIDE_COLOURS[side])
+            else:
+                canvas = draw_meshes(image, _meshes(vertices, faces, i, k), K)
+                canvas = draw_paths(canvas, {s: v[i] for s, v in keypoints.items()}, K, upto=k)
             tiles.append(label(canvas, f"sample {i}  step {k}/{poses - 1}"))
         frames.append(grid(tiles))
     return grid(panels), frames

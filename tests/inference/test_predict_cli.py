@@ -176,3 +176,38 @@ def test_state_from_image_example(tiny_model_dir, tmp_path):
     assert meta["active_hands"] == ["right"] and meta["fov_source"] == "estimated state (default 60 deg)"
     with np.load(out / "prediction.npz") as npz:
         assert npz["right_transl"].shape == (1, 17, 3) and 0.2 < npz["right_transl"][0, 0, 2] < 1.5
+
+
+def _frames(path):
+    import av
+
+    with av.open(str(path)) as container:
+        return np.stack([f.to_ndarray(format="rgb24") for f in container.decode(video=0)])
+
+
+def test_mano_meshes_in_the_pictures(tiny_model_dir, image_path, tmp_path, monkeypatch):
+    from handvla.hands import write_synthetic_mano
+
+    monkeypatch.delenv("HANDVLA_MANO", raising=False)
+    npz, _ = write_synthetic_mano(tmp_path / "mano", np.random.default_rng(0))
+    state = _state_file(tmp_path / "state.npy")
+    common = ["--instruction", INSTR, "--state", str(state), "--samples", "2"]
+    r = _run(tiny_model_dir, image_path, tmp_path / "plain", *common)
+    assert r.exit_code == 0, r.output
+    r = _run(tiny_model_dir, image_path, tmp_path / "mesh", *common, "--mano", str(npz))
+    assert r.exit_code == 0, r.output
+    meta = json.loads((tmp_path / "mesh" / "prediction.json").read_text())
+    assert meta["keypoints"] == "mano" and meta["meshes"] is True
+    assert json.loads((tmp_path / "plain" / "prediction.json").read_text())["meshes"] is False
+    plain, mesh = (np.asarray(Image.open(tmp_path / d / "trajectories.png")) for d in ("plain", "mesh"))
+    assert plain.shape == mesh.shape and (np.abs(plain.astype(int) - mesh).max(axis=-1) > 60).sum() > 100
+    plain_v, mesh_v = (
+        _frames(tmp_path / "plain" / "trajectories.mp4"),
+        _frames(tmp_path / "mesh" / "trajectories.mp4"),
+    )
+    assert plain_v.shape == mesh_v.shape and len(mesh_v) == 17
+    assert all(np.abs(p.astype(int) - m).mean() > 1.0 for p, m in zip(plain_v, mesh_v, strict=True))
+    monkeypatch.setenv("HANDVLA_MANO", str(npz))  # the same convention as --mano, through the environment
+    r = _run(tiny_model_dir, image_path, tmp_path / "env", *common, "--no-video")
+    assert r.exit_code == 0, r.output
+    assert np.array_equal(np.asarray(Image.open(tmp_path / "env" / "trajectories.png")), mesh)

@@ -6,8 +6,9 @@ import pytest
 from handvla.episodes.npy_io import decode_episode_bytes
 from handvla.geometry import intrinsics_from_fov
 from handvla.inference.state_file import load_image, parse_state_dict
-from handvla.perception.mediapipe_hands import HandModelError, hand_landmarker_model
+from handvla.perception.mediapipe_hands import HandModelError, detect_image, hand_landmarker_model
 from handvla.perception.single_image import DEFAULT_FOV_X_DEG, NoHandError, estimate_hand_state
+from handvla.video import VideoReader
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -70,11 +71,27 @@ def test_wrist_left_hand_0001(shared_file):
     assert err < 120.0
 
 
-@pytest.mark.xfail(strict=True, reason="MediaPipe labels the left hand of 0001.jpg 'Right' (score 0.98)")
+@pytest.mark.xfail(
+    strict=True,
+    reason="MediaPipe labels the left hand of 0001.jpg 'Right' (0.985), outvoting its mirror image's 'Left' "
+    "(0.876); its 3D landmarks agree with the wrong label (handvla.perception.handedness)",
+)
 def test_handedness_left_hand_0001(shared_file):
     image, _ = _example(shared_file, "0001")
     state = estimate_hand_state(image)
     assert state["left"] and not state["right"]
+
+
+def test_mirror_vote_recovers_a_mislabelled_hand(shared_file):
+    # human-web.mp4 frame 140 (a person facing the camera): MediaPipe calls both hands "Left" (0.99 and
+    # 0.92), so the image alone yields one hand; its mirror image names the right hand "Left" (0.998).
+    with VideoReader(shared_file("static_bimanual/human-web.mp4")) as video:
+        frame = video.frame(140)
+    alone = detect_image(frame, mirror_vote=False)
+    voted = detect_image(frame)
+    assert list(alone) == ["left"] and sorted(voted) == ["left", "right"]
+    assert voted["right"].keypoints_2d[0, 0] < frame.shape[1] / 2 < voted["left"].keypoints_2d[0, 0]
+    np.testing.assert_allclose(voted["left"].keypoints_2d, alone["left"].keypoints_2d)
 
 
 def test_default_fov(shared_file):
