@@ -10,6 +10,27 @@ example; 1.08 removes most of the depth bias). ``log Z`` is then smoothed over t
 (``sigma`` frames, default 2) within runs of detected frames, moving each joint only along its ray, so
 the 2D fit is kept. Measured on the example: 2.0 cm median wrist error (raw: 4.3 cm).
 
+**Bone lengths ("ray lift").** MediaPipe's relative depths are far too flat on egocentric views: on the
+VITRA example its fingertips lie 0.5-2 cm behind the wrist where the annotation has them 11-12 cm
+behind, so the lifted fingers are foreshortened (distal bones 12-15 mm instead of 24-30 mm) and the
+wrist orientation fitted to them is 41° off. `ray_lift` therefore keeps only the wrist of the palm
+lift and re-places every other joint, parent before child, on its own pixel ray at the skeleton's
+rest bone length from its parent (the two intersections of the ray with that sphere; the closest
+point of the ray when it misses). The choice between the nearer and the farther intersection: for
+the five palm bones (wrist to the finger bases) the farther one when MediaPipe puts the finger base
+behind the wrist, else the nearer; for finger bones the one that bends least from the parent bone
+(fingers are mostly straight between neighbouring joints). Both rules are priors, not exact: the
+palm rule leans to the farther point (when both intersections lie behind the wrist, MediaPipe's
+flat depths still say "behind"), which suits egocentric views, where the fingers point away from the
+camera; picking the intersection whose depth step is closest to MediaPipe's (exact for exact depths)
+gives 37.8° / 59 mm on the example, because MediaPipe's steps are too small. A bent finger seen side
+on is ambiguous for the bend rule (both intersections bend about as much). Median figures on the example (`benchmarks/motion_accuracy.py`'s definitions, reference K):
+wrist orientation 40.8° -> 21.4°, root-relative joints 88 -> 36 mm, finger rotations 31 -> 27°. Other
+sign rules measured: MediaPipe's depth order for the finger bones too 36 mm / 31°; always the farther
+point 28 mm / 26° for the fingers but 65° for the wrist when the palm uses it too (the example's
+fingers all point away from the camera; the rule is not general); a rigid PnP of the six palm joints
+(1.5 px reprojection) 43° / 71 mm (the palm is too small and flat to fix the orientation).
+
 **Rotations.** `solve_ik` (prior "mean", i.e. swing-only with the default skeleton) gives
 ``global_orient`` and ``hand_pose``; the episode joints are the skeleton's forward kinematics from them
 at the lifted wrist, so every written field is MANO-consistent. Skeleton: `HandSkeleton.from_mano` of
@@ -23,7 +44,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from handvla.hands import MANO_PARENTS, MANO_TIP_PARENTS, HandSkeleton, solve_ik
+from handvla.hands import MANO_PARENTS, MANO_TIP_PARENTS, OPENPOSE_PARENTS, HandSkeleton, solve_ik
 from handvla.hands.synthetic import synthetic_rest_skeleton
 
 DEFAULT_HAND_SCALE = 1.08
@@ -87,6 +108,52 @@ def smooth_in_runs(values: np.ndarray, valid: np.ndarray, sigma: float, max_gap:
     return flat.reshape(out.shape)
 
 
+def bone_lengths(skeleton: HandSkeleton) -> np.ndarray:
+    """Rest length ``(21,)`` (metres) of the bone from each OpenPose joint's parent (0 for the wrist)."""
+    joints = skeleton.forward(np.eye(3)[None], skeleton.mean_pose[None], np.zeros((1, 3)))[0]
+    lengths = np.zeros(21)
+    for i in range(1, 21):
+        lengths[i] = np.linalg.norm(joints[i] - joints[OPENPOSE_PARENTS[i]])
+    return lengths
+
+
+def _cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cosine of the angle between ``a`` and ``b`` ``(T, 3)``."""
+    norms = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1)
+    return np.einsum("tk,tk->t", a, b) / np.maximum(norms, 1e-12)
+
+
+def ray_lift(
+    wrist: np.ndarray, keypoints_2d: np.ndarray, keypoints_z: np.ndarray, K: np.ndarray, lengths: np.ndarray
+) -> np.ndarray:
+    """Joints ``(T, 21, 3)`` (metres, camera frame) from the wrist ``(T, 3)``, the 2D keypoints
+    ``(T, 21, 2)`` (px) and MediaPipe's relative depths ``(T, 21)``, each joint on its pixel ray at
+    ``lengths (21,)`` from its parent (see the module docstring for the choice of intersection)."""
+    K = np.asarray(K, dtype=np.float64)
+    uv = np.asarray(keypoints_2d, dtype=np.float64)
+    rays = np.stack(
+        [(uv[..., 0] - K[0, 2]) / K[0, 0], (uv[..., 1] - K[1, 2]) / K[1, 1], np.ones(uv.shape[:-1])], -1
+    )
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    z = np.asarray(keypoints_z, dtype=np.float64)
+    joints = np.zeros((*uv.shape[:-1], 3))
+    joints[:, 0] = wrist
+    for i in range(1, 21):
+        parent = OPENPOSE_PARENTS[i]
+        p, r = joints[:, parent], rays[:, i]
+        b = np.einsum("tk,tk->t", r, p)
+        disc = b * b - (np.einsum("tk,tk->t", p, p) - lengths[i] ** 2)
+        root = np.sqrt(np.maximum(disc, 0.0))
+        near, far = (b - root)[:, None] * r, (b + root)[:, None] * r
+        if parent == 0:
+            take_far = z[:, i] > z[:, parent]
+        else:
+            up = p - joints[:, OPENPOSE_PARENTS[parent]]
+            take_far = _cosine(far - p, up) > _cosine(near - p, up)
+        joints[:, i] = np.where(take_far[:, None], far, near)
+    return joints
+
+
 def lift_track(
     keypoints_2d: np.ndarray,
     keypoints_z: np.ndarray,
@@ -95,16 +162,22 @@ def lift_track(
     K: np.ndarray,
     hand_scale: float = DEFAULT_HAND_SCALE,
     sigma: float = 2.0,
+    skeleton: HandSkeleton | None = None,
 ) -> np.ndarray:
-    """Metric camera-space joints ``(T, 21, 3)`` of one hand (zeros where not ``valid``)."""
+    """Metric camera-space joints ``(T, 21, 3)`` of one hand (zeros where not ``valid``): the wrist of
+    the palm lift, the other joints by `ray_lift` with the bone lengths of ``skeleton`` (the default
+    skeleton when omitted)."""
     valid = np.asarray(valid, dtype=bool)
     q = lift_rays(keypoints_2d, keypoints_z, K)
     depth = np.ones(len(q))
     if valid.any():
         depth[valid] = palm_depth(q[valid], np.asarray(world)[valid], hand_scale)
     log_z = smooth_in_runs(np.log(np.maximum(depth, 1e-6)), valid, sigma)
-    joints = q * np.exp(log_z)[:, None, None]
-    joints[~valid] = 0.0
+    joints = np.zeros_like(q)
+    if valid.any():
+        wrist = q[valid, 0] * np.exp(log_z[valid])[:, None]
+        lengths = bone_lengths(skeleton or default_skeleton())
+        joints[valid] = ray_lift(wrist, keypoints_2d[valid], keypoints_z[valid], K, lengths)
     return joints
 
 

@@ -9,9 +9,17 @@ import numpy as np
 import pytest
 
 from handvla.geometry import UnifiedCamera, intrinsics_matrix, invert_se3
+from handvla.hands import OPENPOSE_PARENTS
 from handvla.perception.camera_motion import FlowCameraMotion
 from handvla.perception.colmap_poses import interpolate_poses, keyframe_indices
-from handvla.perception.hand3d import default_skeleton, fit_rotations, lift_track, smooth_in_runs
+from handvla.perception.hand3d import (
+    bone_lengths,
+    default_skeleton,
+    fit_rotations,
+    lift_track,
+    ray_lift,
+    smooth_in_runs,
+)
 from handvla.perception.intrinsics import (
     DEFAULT_STATIC_FOV_DEG,
     IntrinsicsError,
@@ -117,18 +125,52 @@ def _synthetic_hand(T: int = 10) -> tuple[np.ndarray, np.ndarray]:
     return sk.forward(glob, pose, wrist), glob
 
 
-def test_lift_recovers_depth_and_ik_round_trip():
-    joints, glob = _synthetic_hand()
+def _observe(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     uv = joints[..., :2] / joints[..., 2:] * 220.0 + [160.0, 120.0]
     z = (joints[..., 2] - joints[:, :1, 2]) / joints[:, :1, 2] * 220.0  # MediaPipe-style relative depth
+    return uv, z
+
+
+def test_lift_keeps_rays_and_bone_lengths_and_ik_round_trips():
+    joints, glob = _synthetic_hand()
+    uv, z = _observe(joints)
     valid = np.ones(len(joints), bool)
     lifted = lift_track(uv, z, joints - joints.mean(1, keepdims=True), valid, K, hand_scale=1.0, sigma=0)
-    np.testing.assert_allclose(lifted, joints, atol=1e-9)
+    np.testing.assert_allclose(lifted[:, 0], joints[:, 0], atol=1e-9)  # the palm lift's wrist
+    np.testing.assert_allclose(_observe(lifted)[0], uv, atol=1e-6)  # every joint on its pixel ray
+    lengths = bone_lengths(default_skeleton())
+    bones = np.linalg.norm(lifted[:, 1:] - lifted[:, list(OPENPOSE_PARENTS[1:])], axis=-1)
+    rest = np.broadcast_to(lengths[1:], bones.shape)
+    assert (bones > rest - 1e-9).all()  # longer only where a ray misses the sphere (closest point)
+    assert np.isclose(bones, rest, rtol=0, atol=1e-9).mean() > 0.95
     smooth = lift_track(uv, z, joints, valid, K, hand_scale=1.0, sigma=2.0)
     assert np.abs(smooth[:, 0, 2] - joints[:, 0, 2]).max() < 0.01
     g, _pose, fk = fit_rotations(joints, valid, "right")
     np.testing.assert_allclose(fk, joints, atol=1e-6)
     np.testing.assert_allclose(g, glob, atol=1e-6)
+
+
+def test_ray_lift_recovers_a_straight_hand_pointing_away():
+    """Straight fingers (the bend rule is exact), finger bases behind the wrist (the palm rule holds),
+    and MediaPipe-style depths flattened 10x: the joints come back exactly."""
+    sk = default_skeleton()
+    T = 6
+    glob = np.stack([cv2.Rodrigues(np.array([0.0, 1.2 + 0.05 * t, 0.2]))[0] for t in range(T)])
+    wrist = np.stack([[0.01 * t, 0.08, 0.35] for t in range(T)])
+    joints = sk.forward(glob, np.broadcast_to(np.eye(3), (T, 15, 3, 3)), wrist)
+    assert (joints[:, [1, 5, 9, 13, 17], 2] > joints[:, :1, 2]).all()
+    uv, z = _observe(joints)
+    lifted = ray_lift(joints[:, 0], uv, z / 10.0, K, bone_lengths(sk))
+    np.testing.assert_allclose(lifted, joints, atol=1e-9)
+
+
+def test_ray_lift_takes_the_closest_point_when_the_ray_misses():
+    lengths = np.full(21, 0.01)
+    uv = np.tile([[160.0, 120.0]], (1, 21, 1))
+    uv[0, 1] = [260.0, 120.0]  # 100 px right of the wrist at 0.5 m: ~0.2 m away, beyond 1 cm
+    lifted = ray_lift(np.array([[0.0, 0.0, 0.5]]), uv, np.zeros((1, 21)), K, lengths)
+    ray = np.array([100 / 220.0, 0.0, 1.0]) / np.linalg.norm([100 / 220.0, 0.0, 1.0])
+    np.testing.assert_allclose(lifted[0, 1], (ray @ [0.0, 0.0, 0.5]) * ray, atol=1e-12)
 
 
 def test_smooth_in_runs_keeps_invalid_rows():
