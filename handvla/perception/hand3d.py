@@ -24,9 +24,15 @@ palm rule leans to the farther point (when both intersections lie behind the wri
 flat depths still say "behind"), which suits egocentric views, where the fingers point away from the
 camera; picking the intersection whose depth step is closest to MediaPipe's (exact for exact depths)
 gives 37.8° / 59 mm on the example, because MediaPipe's steps are too small. A bent finger seen side
-on is ambiguous for the bend rule (both intersections bend about as much). Median figures on the example (`benchmarks/motion_accuracy.py`'s definitions, reference K):
-wrist orientation 40.8° -> 21.4°, root-relative joints 88 -> 36 mm, finger rotations 31 -> 27°. Other
-sign rules measured: MediaPipe's depth order for the finger bones too 36 mm / 31°; always the farther
+on is ambiguous for the bend rule (both intersections bend about as much).
+
+Median figures on the example, lift + IK alone with the annotation's K: wrist orientation 40.8° ->
+21.4°, root-relative joints 88 -> 36 mm, finger rotations 31 -> 27°; through the whole of
+`benchmarks/motion_accuracy.py` (world cleaning and smoothing): 41.1° -> 17.2°, 87.3 -> 26.7 mm,
+26.6° -> 25.4° (the flat-hand IK prior alone costs 11.5° on the annotation's own joints; the default
+skeleton's bone lengths come from this same annotation, so these figures do not include a bone-length
+error). Other sign
+rules measured: MediaPipe's depth order for the finger bones too 36 mm / 31°; always the farther
 point 28 mm / 26° for the fingers but 65° for the wrist when the palm uses it too (the example's
 fingers all point away from the camera; the rule is not general); a rigid PnP of the six palm joints
 (1.5 px reprojection) 43° / 71 mm (the palm is too small and flat to fix the orientation).
