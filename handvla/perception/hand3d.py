@@ -35,7 +35,10 @@ error). Other sign
 rules measured: MediaPipe's depth order for the finger bones too 36 mm / 31°; always the farther
 point 28 mm / 26° for the fingers but 65° for the wrist when the palm uses it too (the example's
 fingers all point away from the camera; the rule is not general); a rigid PnP of the six palm joints
-(1.5 px reprojection) 43° / 71 mm (the palm is too small and flat to fix the orientation).
+(1.5 px reprojection) 43° / 71 mm (the palm is too small and flat to fix the orientation). Not on
+every view: on the example photo 0002.jpg (hand seen from above, fingers curled) MediaPipe's depth
+steps are within ~1 cm of the annotation's, and the ray lift turns its wrist orientation error from
+5.8° into 23.5°, so the single-image state (`handvla.perception.single_image`) keeps the palm lift.
 
 **Rotations.** `solve_ik` (prior "mean", i.e. swing-only with the default skeleton) gives
 ``global_orient`` and ``hand_pose``; the episode joints are the skeleton's forward kinematics from them

@@ -16,7 +16,8 @@ Steps, all with the CPU components of the video pipeline:
 2. **Camera**: ``fov_x_deg`` when given, else `DEFAULT_FOV_X_DEG` = 60° horizontal (the static-camera
    default of `handvla.perception.intrinsics`; single-image self-calibration is not available on CPU),
    square pixels, principal point at the centre of the image as passed (i.e. after any EXIF transpose).
-3. **Depth**: the palm lift of `hand3d` with `DEFAULT_HAND_SCALE` (one frame, no temporal smoothing).
+3. **Depth**: the palm lift of `hand3d` with `DEFAULT_HAND_SCALE` (one frame, no temporal smoothing),
+   without the video path's bone-length ray lift (`hand3d.ray_lift`: 23.5° instead of 5.8° on 0002.jpg).
    The absolute depth scales with the focal: a wrong FoV moves the hand along its ray, so its image
    projection stays right.
 4. **Rotations**: `hand3d.fit_rotations` (`solve_ik`, prior "mean", `default_skeleton`), which returns
