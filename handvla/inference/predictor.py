@@ -124,6 +124,28 @@ def check_samples(samples: Any) -> int:
     return int(samples)
 
 
+def _checked(
+    image: Any,
+    instruction: Any,
+    state: Any,
+    state_dim: int,
+    state_mask: Any,
+    action_mask: Any,
+    fov: Any,
+    samples: Any,
+) -> tuple:
+    """The checked inputs of one prediction; the action mask defaults to the state mask and must
+    select a hand."""  # fmt: skip
+    image, instruction = check_image(image), check_instruction(instruction)
+    state = check_vector(state, (state_dim,), "state")
+    state_mask = check_mask(state_mask, "state_mask")
+    amask = check_mask(state_mask if action_mask is None else action_mask, "action_mask", steps=True)
+    fov, samples = check_fov(fov), check_samples(samples)
+    if not amask.any():
+        raise InputError("action_mask selects no hand: nothing to predict")
+    return image, instruction, state, state_mask, amask, fov, samples
+
+
 class Predictor:
     """A loaded model plus its statistics, predicting raw chunks from raw states.
 
@@ -209,13 +231,9 @@ class Predictor:
         """
         if self.human_statistics is None:
             raise InputError("this model has no human statistics: it cannot take a 122-d human state")
-        image, instruction = check_image(image), check_instruction(instruction)
-        state = check_vector(state, (HUMAN_STATE_DIM,), "state")
-        state_mask = check_mask(state_mask, "state_mask")
-        amask = check_mask(state_mask if action_mask is None else action_mask, "action_mask", steps=True)
-        fov, samples = check_fov(fov), check_samples(samples)
-        if not amask.any():
-            raise InputError("action_mask selects no hand: nothing to predict")
+        image, instruction, state, state_mask, amask, fov, samples = _checked(
+            image, instruction, state, HUMAN_STATE_DIM, state_mask, action_mask, fov, samples
+        )
         normalised = self.human_statistics.normalize_state(state)
         state212, mask212 = pad_human_state(normalised, state_mask)
         _, amask192 = pad_actions(None, amask)
@@ -245,13 +263,9 @@ class Predictor:
                 f"{self.embodiment.name} state (give robot statistics)"
             )
         emb = self.embodiment
-        image, instruction = check_image(image), check_instruction(instruction)
-        state = check_vector(state, (emb.dim,), "state")
-        state_mask = check_mask(state_mask, "state_mask")
-        amask = check_mask(state_mask if action_mask is None else action_mask, "action_mask", steps=True)
-        fov, samples = check_fov(fov), check_samples(samples)
-        if not amask.any():
-            raise InputError("action_mask selects no hand: nothing to predict")
+        image, instruction, state, state_mask, amask, fov, samples = _checked(
+            image, instruction, state, emb.dim, state_mask, action_mask, fov, samples
+        )
         normalised = self.robot_statistics.normalize_state(state)
         state212, mask212 = emb.state_to_human(normalised, state_mask)
         _, amask192 = emb.actions_to_human(np.zeros((CHUNK, emb.dim)), amask)
