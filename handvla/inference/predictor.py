@@ -135,7 +135,7 @@ def _checked(
     samples: Any,
 ) -> tuple:
     """The checked inputs of one prediction; the action mask defaults to the state mask and must
-    select a hand."""  # fmt: skip
+    select a hand."""
     image, instruction = check_image(image), check_instruction(instruction)
     state = check_vector(state, (state_dim,), "state")
     state_mask = check_mask(state_mask, "state_mask")
