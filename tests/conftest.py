@@ -28,6 +28,12 @@ def example_episode_path() -> Path:
 
 
 @pytest.fixture
+def hawor_video_path() -> Path:
+    """The HaWoR kitchen video (121 frames at 30 fps, 1920x1080, moving camera)."""
+    return shared_file("hawor_kitchen/video_0.mp4")
+
+
+@pytest.fixture
 def vlm_server() -> Iterator[ChatServer]:
     """A real chat-completions server on 127.0.0.1 (see ``tests/vlm_server.py``)."""
     with running_server() as srv:

@@ -23,10 +23,18 @@ def motion(
     motion_threshold: Annotated[
         float | None, typer.Option(help="moving-camera flow threshold (fraction of the width per frame)")
     ] = None,
+    clip_seconds: Annotated[
+        float, typer.Option("--clip-seconds", help="long videos are labelled in clips of this length")
+    ] = 20.0,
+    overlap_seconds: Annotated[
+        float,
+        typer.Option("--overlap-seconds", help="frames shared by consecutive clips (at most half a clip)"),
+    ] = 2.0,
 ) -> None:
     """Label VIDEO (camera, intrinsics, both hands) and write the episode to OUT."""
     from handvla.episodes import write_episode
     from handvla.labeling import MotionOptions, label_motion
+    from handvla.labeling.motion_clips import check_clip_options
     from handvla.perception.intrinsics import IntrinsicsError
     from handvla.perception.mediapipe_hands import HandModelError
     from handvla.video import VideoError
@@ -34,7 +42,18 @@ def motion(
     if not video.is_file():
         typer.echo(f"error: {video}: no such video file", err=True)
         raise typer.Exit(2)
-    options = MotionOptions(intrinsics=intrinsics, fov_deg=fov_deg, motion_threshold=motion_threshold)
+    try:
+        check_clip_options(clip_seconds, overlap_seconds)
+    except ValueError as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from None
+    options = MotionOptions(
+        intrinsics=intrinsics,
+        fov_deg=fov_deg,
+        motion_threshold=motion_threshold,
+        clip_seconds=clip_seconds,
+        overlap_seconds=overlap_seconds,
+    )
     try:
         result = label_motion(video, options)
     except (VideoError, ValueError) as err:
@@ -53,6 +72,9 @@ def motion(
         f"(fx {ep.intrinsics[0, 0]:.1f}), right kept {int(ep.kept('right').sum())}, "
         f"left kept {int(ep.kept('left').sum())}, path {ep.total_transl_dist:.3f} m"
     )
+    if len(result.clips) > 1:
+        typer.echo(f"{len(result.clips)} clips: " + ", ".join(
+            f"[{c.span.start}, {c.span.stop})" for c in result.clips))  # fmt: skip
     for note in result.notes:
         typer.echo(f"note: {note}")
     typer.echo(f"wrote {out}")

@@ -36,6 +36,12 @@ def process(
     fov_deg: Annotated[
         float | None, typer.Option(help="Horizontal FoV in degrees (instead of --intrinsics).")
     ] = None,
+    clip_seconds: Annotated[
+        float, typer.Option(help="Motion labeling works on clips of this length (seconds).")
+    ] = 20.0,
+    overlap_seconds: Annotated[
+        float, typer.Option(help="Seconds shared by consecutive clips (at most half a clip).")
+    ] = 2.0,
     vlm_base_url: VlmBaseUrl = None,
     vlm_model: VlmModel = None,
     vlm_api_key: VlmApiKey = None,
@@ -43,16 +49,20 @@ def process(
 ) -> None:
     """Motion labeling -> segmentation -> captioning -> episodes, resumable; a manifest per video."""
     from handvla.labeling.caption.settings import resolve_vlm_settings
+    from handvla.labeling.motion_clips import check_clip_options
     from handvla.pipeline.runner import process as run
     from handvla.pipeline.video_job import ProcessSettings
 
     with clean_errors():
+        check_clip_options(clip_seconds, overlap_seconds)
         vlm = resolve_vlm_settings(
             {"base_url": vlm_base_url, "model": vlm_model, "api_key": vlm_api_key}, vlm_config
         )
         settings = ProcessSettings(
             intrinsics=None if intrinsics is None else str(intrinsics),
             fov_deg=fov_deg,
+            clip_seconds=clip_seconds,
+            overlap_seconds=overlap_seconds,
             vlm=None
             if vlm is None
             else {"base_url": vlm.base_url, "model": vlm.model, "api_key": vlm.api_key},

@@ -1,24 +1,40 @@
 """3D motion labeling of one video into one VITRA-1M episode (CPU).
 
-`label_motion(video)` runs, timing each stage (`MotionResult.timings`):
+`label_motion(video)` cuts the video into overlapping clips (`handvla.labeling.motion_clips`: default
+20 s, 2 s overlap; a video of at most one clip is one clip) and runs, on each clip independently (only
+its frames are decoded), timing each stage summed over the clips (`MotionResult.timings`):
 
-1. **read:** all frames, resized to at most ``work_width`` px wide (default 480; K is estimated at
-   this size and scaled back to the video's size in the episode); Ego4D calibrations undistort here;
+1. **read:** the clip's frames, resized to at most ``work_width`` px wide (default 480; K is estimated
+   at this size and scaled back to the video's size in the episode); Ego4D calibrations undistort here;
 2. **hands:** `MediaPipeHands` (VIDEO mode) and hand/forearm masks;
 3. **motion:** `FlowCameraMotion` decides static vs moving (score and threshold are reported);
 4. **poses + intrinsics:** moving: `ColmapPoses` (focal self-calibrated unless K / FoV are given);
    static: identity extrinsics and the user K, else the default FoV. If the SfM fails, the camera
-   falls back to chained KLT rotations with zero translation (``result.notes`` says so);
+   falls back to chained KLT rotations with zero translation (``result.notes`` says so). The clip's
+   world is its first frame's camera;
+
+then chooses **one K for the video**: the user's when given, else the median focal of the clips whose
+SfM self-calibrated it, else the default FoV (static clips, failed SfM); and with that K, per clip:
+
 5. **lift:** metric camera-space joints per hand (`handvla.perception.hand3d`);
 6. **scale:** moving camera: `HandDepthScale` turns the SfM units into metres (unscaled and noted
    when impossible);
-7. **world:** hands composed with the camera-to-world poses, cleaned (`clean_world_track`), then IK
-   (`fit_rotations`) in world space, and `HandTrack.from_world`.
 
-The episode spans the whole video (``video_decode_frame = 0..T-1``), ``anno_type`` is the hand kept on
-more frames (right on a tie), no captions (``caption_status = "none"``). The world frame is the first
-frame's camera. ``beta`` is zeros (see `handvla.perception.hand3d`). A video without hands gives empty
-(never kept) tracks.
+and finally, over the video:
+
+7. **world:** the clips' cameras aligned into the world of the video's first frame and cross-faded on
+   shared frames (`compose_extrinsics`: rigid for metric clips, scale from the overlap for the others);
+   each clip's hands composed with the video's camera-to-world poses and cleaned
+   (`clean_world_track`), blended across clips (`blend_joints`), then IK (`fit_rotations`) in world
+   space on the blended joints, and `HandTrack.from_world`.
+
+With one clip, step 7 is exactly the single-run labeling (identity alignment, no blending). The
+episode spans the whole video (``video_decode_frame = 0..T-1``), ``anno_type`` is the hand kept on more
+frames (right on a tie), no captions (``caption_status = "none"``). ``beta`` is zeros (see
+`handvla.perception.hand3d`). A video without hands gives empty (never kept) tracks. Per-clip facts
+(frame ranges, own focal and scale, alignment residuals) are in ``MotionResult.clips``; with several
+clips ``notes`` name the clip they come from and ``motion`` / ``poses`` / ``detections`` are the
+video's, each frame taken from the clip of largest cross-fade weight.
 """
 
 from __future__ import annotations
@@ -27,24 +43,24 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from handvla.episodes import Episode, HandTrack
 from handvla.geometry import UnifiedCamera, invert_se3, transform_points
 from handvla.hands import HandSkeleton
+from handvla.labeling.motion_clips import (
+    ClipAlignment,
+    ClipSpan,
+    ComposedCameras,
+    blend_joints,
+    compose_extrinsics,
+    frame_owners,
+    plan_clips,
+)
+from handvla.labeling.motion_stages import SIDES, ClipLabels, lift_clip, observe_clip, probe_video
 from handvla.labeling.motion_world import CleaningOptions, clean_world_track
-from handvla.perception.camera_motion import FlowCameraMotion, klt_rotations
-from handvla.perception.colmap_poses import ColmapPoses, SfMError
-from handvla.perception.hand3d import DEFAULT_HAND_SCALE, fit_rotations, lift_track
-from handvla.perception.intrinsics import apply_undistortion, default_static_intrinsics, intrinsics_for_video
-from handvla.perception.masks import detection_masks
-from handvla.perception.mediapipe_hands import MediaPipeHands
+from handvla.perception.hand3d import DEFAULT_HAND_SCALE, fit_rotations
 from handvla.perception.protocols import CameraMotionResult, CameraPoses, HandDetections
-from handvla.perception.scale import HandDepthScale, scale_poses
-from handvla.video import VideoReader
-
-SIDES = ("left", "right")
 
 
 @dataclass
@@ -55,14 +71,30 @@ class MotionOptions:
     fov_deg: float | None = None
     work_width: int = 480
     motion_threshold: float | None = None
-    force_moving: bool | None = None  # override the static/moving decision
+    force_moving: bool | None = None  # override the static/moving decision of every clip
     hand_scale: float = DEFAULT_HAND_SCALE
     depth_sigma: float = 2.0
     hand_confidence: float = 0.3
     hand_model: str | Path | None = None
     skeleton: HandSkeleton | None = None
-    sfm_stride: int | None = 1
+    sfm_stride: int | None = None
     cleaning: CleaningOptions = field(default_factory=CleaningOptions)
+    clip_seconds: float = 20.0  # clip length (`plan_clips`)
+    overlap_seconds: float = 2.0  # frames shared by consecutive clips, at most half a clip
+
+
+@dataclass(frozen=True)
+class ClipInfo:
+    """One clip of a labelled video: its frames, what it measured alone, and how it was aligned."""
+
+    span: ClipSpan
+    moving: bool
+    motion_score: float
+    focal: float  # px at the working resolution: the clip's own (self-calibrated, given or default)
+    intrinsics_source: str
+    metric: bool  # the clip's translation is metric on its own (static, or hand-depth scale found)
+    scale: float | None  # metres per SfM unit from `HandDepthScale`, when it was estimated
+    alignment: ClipAlignment
 
 
 @dataclass
@@ -78,54 +110,85 @@ class MotionResult:
     detections: HandDetections
     timings: dict[str, float]
     notes: list[str]
+    clips: list[ClipInfo] = field(default_factory=list)
 
 
-def _read_frames(path: Path, work_width: int) -> tuple[list[np.ndarray], float, tuple[int, int]]:
-    reader = VideoReader(path)
-    try:
-        h, w = reader.height, reader.width
-        fps = float(reader.fps or 30.0)
-        frames = []
-        for frame in reader.iter_frames():
-            if frame.shape[1] > work_width:
-                nh = int(round(frame.shape[0] * work_width / frame.shape[1]))
-                frame = cv2.resize(frame, (work_width, nh), interpolation=cv2.INTER_AREA)
-            frames.append(np.ascontiguousarray(frame))
-    finally:
-        reader.close()
-    if not frames:
-        raise ValueError(f"{path}: the video has no decodable frame")
-    return frames, fps, (h, w)
+def _video_intrinsics(clips: list[ClipLabels]) -> tuple[np.ndarray, str]:
+    """One K ``(3, 3)`` for the video (see the module docstring) and its source."""
+    calibrated = [c for c in clips if c.calibrated]
+    if not calibrated:
+        return clips[0].K, clips[0].source
+    K = calibrated[0].K.copy()
+    K[0, 0] = K[1, 1] = float(np.median([c.K[0, 0] for c in calibrated]))
+    return K, "colmap"
 
 
-def _side_arrays(det: HandDetections, side: str) -> tuple[np.ndarray, ...]:
-    T = det.num_frames
-    kp, z, world = np.zeros((T, 21, 2)), np.zeros((T, 21)), np.zeros((T, 21, 3))
-    valid = np.zeros(T, dtype=bool)
-    for t, frame in enumerate(det.frames):
-        if side in frame:
-            o = frame[side]
-            kp[t], z[t], world[t], valid[t] = o.keypoints_2d, o.keypoints_z, o.world, True
-    return kp, z, world, valid
+def _world_hand(
+    clips: list[ClipLabels], ext: np.ndarray, side: str, fps: float, opt: MotionOptions
+) -> tuple[np.ndarray, np.ndarray]:
+    """Video-world joints ``(T, 21, 3)`` and kept mask ``(T,)`` of one hand, blended over the clips,
+    from the video's extrinsics ``ext`` ``(T, 4, 4)``."""
+    c2w = invert_se3(ext)
+    joints, kept = [], []
+    for clip in clips:
+        valid = clip.detected[side]
+        world = np.zeros_like(clip.joints_cam[side])
+        clip_c2w = c2w[clip.span.start : clip.span.stop]
+        world[valid] = transform_points(clip_c2w[valid], clip.joints_cam[side][valid])
+        world, k = clean_world_track(world, valid, fps, opt.cleaning)
+        joints.append(world)
+        kept.append(k)
+    return blend_joints([c.span for c in clips], joints, kept)
 
 
-def _rotation_only_poses(frames, masks, K) -> CameraPoses:
-    rel, ok = klt_rotations(frames, K, masks)
-    ext = np.tile(np.eye(4), (len(frames), 1, 1))
-    for t in range(1, len(frames)):
-        ext[t, :3, :3] = rel[t - 1] @ ext[t - 1, :3, :3]
-    return CameraPoses(
-        extrinsics=ext, registered=np.concatenate([[True], ok]), info={"klt_pairs": float(ok.sum())}
+def _composite(
+    clips: list[ClipLabels], cameras: ComposedCameras, K: np.ndarray
+) -> tuple[CameraMotionResult, CameraPoses, HandDetections]:
+    """The video's motion decision, poses and detections from several clips."""
+    spans = [c.span for c in clips]
+    T = spans[-1].stop
+    owner = frame_owners(spans, T)
+    local = np.arange(T) - np.array([spans[k].start for k in owner])
+    scores = [c.motion.score for c in clips]
+    last_pair = [len(c.motion.per_pair) - 1 for c in clips]  # a 1-frame overlap's owner may end there
+    per_pair = np.array(
+        [clips[k].motion.per_pair[min(i, last_pair[k])] for k, i in zip(owner[:-1], local[:-1], strict=True)]
     )
+    motion = CameraMotionResult(
+        moving=any(c.moving for c in clips),
+        score=float(max(scores)),
+        threshold=clips[0].motion.threshold,
+        per_pair=per_pair,
+    )
+    points = [
+        (a.scale * c.poses.points_world) @ a.transform[:3, :3].T + a.transform[:3, 3]
+        for c, a in zip(clips, cameras.alignments, strict=True)
+    ]
+    chain, metric = True, True  # a clip is metric on its own, or by the scale of a metric neighbour
+    for c, a in zip(clips, cameras.alignments, strict=True):
+        chain = c.poses.metric or (chain and a.measured_scale is not None)
+        metric = metric and chain
+    poses = CameraPoses(
+        extrinsics=cameras.extrinsics,
+        registered=cameras.registered,
+        focal=float(K[0, 0]) if any(c.calibrated for c in clips) else None,
+        metric=metric,
+        points_world=np.concatenate(points, axis=0),
+        info={"clips": float(len(clips))},
+    )
+    detections = HandDetections(
+        frames=[clips[k].detections.frames[i] for k, i in zip(owner, local, strict=True)],
+        image_size=clips[0].detections.image_size,
+    )
+    return motion, poses, detections
 
 
 def label_motion(video: str | Path, options: MotionOptions | None = None) -> MotionResult:
     """Label ``video`` (see the module docstring). Raises `handvla.video.VideoError` (naming the file)
-    for unreadable videos."""
+    for unreadable videos, ValueError for clip options `plan_clips` rejects."""
     opt = options or MotionOptions()
     path = Path(video)
     timings: dict[str, float] = {}
-    notes: list[str] = []
     clock = time.perf_counter()
 
     def lap(name: str) -> None:
@@ -134,74 +197,29 @@ def label_motion(video: str | Path, options: MotionOptions | None = None) -> Mot
         timings[name] = timings.get(name, 0.0) + now - clock
         clock = now
 
-    frames, fps, (src_h, src_w) = _read_frames(path, opt.work_width)
-    h, w = frames[0].shape[:2]
-    T = len(frames)
-    user = intrinsics_for_video((h, w), opt.intrinsics, opt.fov_deg)
-    if user is not None and user.undistort is not None:
-        frames = [apply_undistortion(f, user.undistort) for f in frames]
-    lap("read")
+    num_frames, fps, (src_h, src_w) = probe_video(path)
+    spans = plan_clips(num_frames, fps, opt.clip_seconds, opt.overlap_seconds)
+    clips = [observe_clip(path, span, fps, opt, lap) for span in spans]
+    h, w = clips[0].size
+    K, source = _video_intrinsics(clips)
+    for clip in clips:
+        lift_clip(clip, K, opt, lap)
 
-    detections = MediaPipeHands(opt.hand_model, confidence=opt.hand_confidence)(frames, fps)
-    masks = detection_masks(detections)
-    lap("hands")
-
-    estimator = FlowCameraMotion() if opt.motion_threshold is None else FlowCameraMotion(opt.motion_threshold)
-    motion = estimator(frames, masks)
-    moving = motion.moving if opt.force_moving is None else bool(opt.force_moving)
-    lap("motion")
-
-    if moving:
-        K = user.K if user is not None else None
-        try:
-            poses = ColmapPoses(stride=opt.sfm_stride)(frames, masks, K, fps)
-            if K is None:
-                K = np.array([[poses.focal, 0, w / 2.0], [0, poses.focal, h / 2.0], [0, 0, 1]])
-            source = user.source if user is not None else "colmap"
-            if not poses.registered.all():
-                notes.append(f"{int((~poses.registered).sum())} frames interpolated between SfM poses")
-        except SfMError as err:
-            K = K if K is not None else default_static_intrinsics((h, w)).K
-            source = user.source if user is not None else "default-fov"
-            poses = _rotation_only_poses(frames, masks, K)
-            notes.append(f"SfM failed ({err}); rotation-only KLT camera, zero translation")
-    else:
-        intr = user or default_static_intrinsics((h, w))
-        K, source = intr.K, intr.source
-        poses = CameraPoses(
-            extrinsics=np.tile(np.eye(4), (T, 1, 1)), registered=np.ones(T, bool), metric=True
-        )
-    lap("poses")
-
-    joints_cam: dict[str, np.ndarray] = {}
-    detected: dict[str, np.ndarray] = {}
-    for side in SIDES:
-        kp, z, world, valid = _side_arrays(detections, side)
-        joints_cam[side] = lift_track(kp, z, world, valid, K, opt.hand_scale, opt.depth_sigma)
-        detected[side] = valid
-    lap("lift")
-
-    if moving and not poses.metric and poses.points_world.size:
-        scale = HandDepthScale()(poses, joints_cam, detected, K, image_width=w)
-        if scale is None:
-            notes.append("metric scale unavailable (no hand near scene points): translation in SfM units")
-        else:
-            poses = scale_poses(poses, scale)
-    lap("scale")
-
-    ext = poses.extrinsics
-    c2w = invert_se3(ext)
+    cameras = compose_extrinsics(
+        spans,
+        [c.poses.extrinsics for c in clips],
+        [c.poses.metric for c in clips],
+        [c.poses.registered for c in clips],
+    )
+    ext, alignments = cameras.extrinsics, cameras.alignments
     tracks: dict[str, HandTrack] = {}
     kept_counts = {}
     for side in SIDES:
-        valid = detected[side]
-        if not valid.any():
+        if not any(c.detected[side].any() for c in clips):
             tracks[side] = HandTrack.absent(ext)
             kept_counts[side] = 0
             continue
-        world = np.zeros_like(joints_cam[side])
-        world[valid] = transform_points(c2w[valid], joints_cam[side][valid])
-        world, kept = clean_world_track(world, valid, fps, opt.cleaning)
+        world, kept = _world_hand(clips, ext, side, fps, opt)
         kept_counts[side] = int(kept.sum())
         if not kept.any():
             tracks[side] = HandTrack.absent(ext)
@@ -213,6 +231,22 @@ def label_motion(video: str | Path, options: MotionOptions | None = None) -> Mot
         tracks[side] = HandTrack.from_world(ext, np.zeros(10), glob, pose, fk, kept.astype(np.int64))
     lap("world")
 
+    infos = [
+        ClipInfo(
+            span=c.span, moving=c.moving, motion_score=c.motion.score, focal=float(c.K[0, 0]),
+            intrinsics_source=c.source, metric=c.poses.metric, scale=c.scale, alignment=a,
+        )
+        for c, a in zip(clips, alignments, strict=True)
+    ]  # fmt: skip
+    if len(clips) == 1:
+        only = clips[0]
+        motion, poses, detections, notes = only.motion, only.poses, only.detections, only.notes
+    else:
+        motion, poses, detections = _composite(clips, cameras, K)
+        notes = [
+            f"clip {k} [{c.span.start}, {c.span.stop}): {n}" for k, c in enumerate(clips) for n in c.notes
+        ]
+        notes += [_alignment_note(k, info) for k, info in enumerate(infos) if k > 0]
     if all(c == 0 for c in kept_counts.values()):
         notes.append("no hands detected: empty tracks")
     anno = "left" if kept_counts["left"] > kept_counts["right"] else "right"
@@ -222,7 +256,7 @@ def label_motion(video: str | Path, options: MotionOptions | None = None) -> Mot
     episode = Episode(
         extrinsics=ext,
         intrinsics=K_out,
-        video_decode_frame=np.arange(T, dtype=np.int64),
+        video_decode_frame=np.arange(num_frames, dtype=np.int64),
         video_name=path.stem,
         anno_type=anno,
         text={"left": [], "right": []},
@@ -233,5 +267,17 @@ def label_motion(video: str | Path, options: MotionOptions | None = None) -> Mot
     )
     return MotionResult(
         episode=episode, motion=motion, K_work=K, work_size=(h, w), intrinsics_source=source,
-        poses=poses, detections=detections, timings=timings, notes=notes,
+        poses=poses, detections=detections, timings=timings, notes=notes, clips=infos,
     )  # fmt: skip
+
+
+def _alignment_note(k: int, info: ClipInfo) -> str:
+    a = info.alignment
+    measured = "n/a (overlap too still)" if a.measured_scale is None else f"{a.measured_scale:.3f}"
+    applied = f", scale {a.scale:.3f} applied (clip not metric)" if a.scale != 1.0 else ""
+    gap = f" ({a.gap_frames} frames from the poses both clips estimated)" if a.gap_frames else ""
+    return (
+        f"clip {k} [{info.span.start}, {info.span.stop}) aligned on {a.overlap_frames} frames{gap}: residual "
+        f"{a.rotation_residual_deg:.2f} deg, {a.center_residual:.3f} (m or SfM units); overlap scale ratio "
+        f"{measured}{applied}"
+    )

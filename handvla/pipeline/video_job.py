@@ -31,6 +31,8 @@ class ProcessSettings:
 
     intrinsics: str | None = None  # a K (.json / .npy) or an official Ego4D intrinsics .npy
     fov_deg: float | None = None  # horizontal FoV when no intrinsics are given
+    clip_seconds: float = 20.0  # motion labeling clip length (`handvla.labeling.motion_clips`)
+    overlap_seconds: float = 2.0  # frames shared by consecutive motion clips
     segment: SegmentConfig = field(default_factory=SegmentConfig)
     vlm: dict[str, str | None] | None = None  # base_url, model, api_key; None: captions pending
     caption_cache: str | None = None  # where VLM replies are cached (default: DATASET_DIR/work/vlm-cache)
@@ -63,7 +65,13 @@ def _motion(video: Path, work: Path, settings: ProcessSettings, timings: dict, n
         return read_episode(path)
     from handvla.labeling.motion import MotionOptions, label_motion
 
-    result = label_motion(video, MotionOptions(intrinsics=settings.intrinsics, fov_deg=settings.fov_deg))
+    options = MotionOptions(
+        intrinsics=settings.intrinsics,
+        fov_deg=settings.fov_deg,
+        clip_seconds=settings.clip_seconds,
+        overlap_seconds=settings.overlap_seconds,
+    )
+    result = label_motion(video, options)
     for name, seconds in result.timings.items():
         timings[f"motion.{name}"] = seconds
     notes.extend(result.notes)

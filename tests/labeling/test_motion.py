@@ -80,3 +80,83 @@ def test_example_clip(example_episode_path, tmp_path):
     wrist = np.linalg.norm(ep.right.joints_camspace[both, 0] - ref.right.joints_camspace[both, 0], axis=1)
     assert np.median(wrist) < 0.03
     assert ep.total_transl_dist == pytest.approx(ref.total_transl_dist, rel=0.2)
+
+
+def test_cli_rejects_bad_clip_options(tmp_path):
+    video = write_video(tmp_path / "v.mp4", [np.zeros((32, 32, 3), np.uint8)] * 3, fps=10.0)
+    args = ["motion", str(video), "--out", str(tmp_path / "x.npy"), "--clip-seconds", "2"]
+    res = CliRunner().invoke(app, [*args, "--overlap-seconds", "2"])
+    assert res.exit_code == 2 and "overlap_seconds must be in (0, clip_seconds / 2]" in res.output
+    res = CliRunner().invoke(
+        app, ["process", str(video), "--out", str(tmp_path / "ds"), "--overlap-seconds", "0"]
+    )
+    assert res.exit_code == 2 and "overlap_seconds" in res.output
+    assert not (tmp_path / "x.npy").exists() and not (tmp_path / "ds").exists()
+
+
+@needs_model
+def test_cli_static_video_in_clips(tmp_path):
+    rng = np.random.default_rng(1)
+    base = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    video = write_video(tmp_path / "still.mp4", [base] * 30, fps=10.0)
+    out = tmp_path / "ep.npy"
+    args = ["motion", str(video), "--out", str(out), "--clip-seconds", "1", "--overlap-seconds", "0.3"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "4 clips: [0, 10), [7, 17), [14, 24), [21, 30)" in res.output
+    ep = read_episode(out)
+    assert ep.num_frames == 30 and np.array_equal(ep.video_decode_frame, np.arange(30))
+    assert np.allclose(ep.extrinsics, np.eye(4)) and not ep.kept("right").any()
+
+
+def _relative_motion(ext: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations ``(n, 3, 3)`` and camera displacements ``(n, 3)`` (in the first camera's frame) of
+    ``frames`` relative to ``frames[0]``: comparable across different world frames."""
+    c2w = np.linalg.inv(ext[frames])
+    rel = np.linalg.inv(c2w[0]) @ c2w
+    return rel[:, :3, :3], rel[:, :3, 3]
+
+
+@needs_model
+@pytest.mark.slow
+def test_hawor_clips_agree_with_single_run(hawor_video_path, tmp_path):
+    """The 121-frame HaWoR kitchen video (30 fps, turning and walking camera) as 3 clips of 2 s (0.5 s
+    overlap) against one run over the whole video. The single run's SfM registers only part of the
+    video (frames before its first registered frame are held still), so the camera paths are compared
+    on the frames it registered, relative to the first of them: rotations within a few degrees, the
+    path length within the per-clip metric scale errors (±20 % each, `handvla.perception.scale`)."""
+    from handvla.episodes import check_episode_file, write_episode
+    from handvla.geometry import geodesic_angle
+    from handvla.labeling import MotionOptions, label_motion
+
+    single = label_motion(hawor_video_path)
+    res = label_motion(hawor_video_path, MotionOptions(clip_seconds=2.0, overlap_seconds=0.5))
+    ep = res.episode
+    assert [(c.span.start, c.span.stop) for c in res.clips] == [(0, 60), (45, 105), (90, 121)]
+    write_episode(tmp_path / "ep.npy", ep)
+    check = check_episode_file(tmp_path / "ep.npy")
+    assert check.valid, check.problems
+    assert ep.num_frames == single.episode.num_frames == 121
+    assert np.array_equal(ep.video_decode_frame, np.arange(121))
+    for clip in res.clips[1:]:
+        a = clip.alignment
+        print(f"clip [{clip.span.start}, {clip.span.stop}): {a.overlap_frames} frames, "
+              f"residual {a.rotation_residual_deg:.2f} deg {a.center_residual:.3f} m, "
+              f"scale ratio {a.measured_scale}")  # fmt: skip
+    frames = np.flatnonzero(single.poses.registered)
+    r_single, d_single = _relative_motion(single.episode.extrinsics, frames)
+    r_clips, d_clips = _relative_motion(ep.extrinsics, frames)
+    rot = np.degrees(geodesic_angle(r_clips, r_single))
+    length = [np.linalg.norm(np.diff(d, axis=0), axis=1).sum() for d in (d_single, d_clips)]
+    print(f"single registered {frames.size} frames ({frames[0]}..{frames[-1]}), composed registered "
+          f"{int(res.poses.registered.sum())}; relative rotation vs single: median {np.median(rot):.2f} "
+          f"max {rot.max():.2f} deg; path on those frames single {length[0]:.3f} m composed "
+          f"{length[1]:.3f} m; whole path single {single.episode.total_transl_dist:.3f} m composed "
+          f"{ep.total_transl_dist:.3f} m; K {single.K_work[0, 0]:.1f} vs {res.K_work[0, 0]:.1f}")  # fmt: skip
+    # real SfM of 2 s clips on a fast-turning camera: clips disagree by a few degrees / centimetres
+    assert all(c.alignment.rotation_residual_deg < 10.0 for c in res.clips[1:])
+    assert all(c.alignment.center_residual < 0.3 for c in res.clips[1:])
+    assert np.median(rot) < 5.0
+    assert length[1] == pytest.approx(length[0], rel=0.5)
+    assert res.K_work[0, 0] == pytest.approx(single.K_work[0, 0], rel=0.1)
+    assert ep.kept("right").sum() >= 0.8 * single.episode.kept("right").sum()
