@@ -36,6 +36,13 @@ def serve(
     max_connections: Annotated[
         int, typer.Option(help="Clients connected at once (one more is answered 503).")
     ] = 64,
+    openpi_chunks: Annotated[
+        bool,
+        typer.Option(
+            "--openpi-chunks",
+            help="Reply one chunk (16, D) instead of (samples, 16, D), for openpi's ActionChunkBroker.",
+        ),
+    ] = False,
 ) -> None:
     """Serve a model over openpi's websocket + msgpack-numpy protocol (GET /healthz for liveness)."""
     from handvla.inference.predictor import Predictor
@@ -54,6 +61,7 @@ def serve(
             max_message_bytes=int(max_message_mb * (1 << 20)),
             workers=workers,
             max_connections=max_connections,
+            openpi_chunks=openpi_chunks,
         )
         server = PolicyServer(predictor, config)
     if host not in ("127.0.0.1", "localhost", "::1") and token is None:

@@ -12,6 +12,10 @@ an observation dict and gets one reply::
     -> {"actions": float32 (K, 16, D) un-normalised (D = 102 human, 36 XHand),
         "policy_timing": {"infer_ms": ...}, "server_timing": {"infer_ms": ..., "prev_total_ms": ...}}
 
+With ``openpi_chunks`` (``handvla serve --openpi-chunks``) the reply is one chunk ``(16, D)``, the
+layout openpi policies return and openpi's ``ActionChunkBroker`` slices step by step (it takes the
+first axis of every array as time); ``samples`` must then be 1.
+
 A malformed request (bad msgpack, wrong keys, shapes, dtypes, units, oversized) is answered with a
 text frame ``"error: ..."`` and the connection stays open (openpi clients raise on any text frame).
 ``GET /healthz`` answers ``OK``. The server binds to 127.0.0.1 unless told otherwise; with a token,
@@ -56,7 +60,8 @@ DEFAULT_MAX_MESSAGE_BYTES = 16 << 20
 class ServerConfig:
     """``max_message_bytes``: larger requests get an error reply (the connection stays open);
     frames above ``4 x`` that close the connection (websocket 1009) so memory stays bounded.
-    ``max_connections``: clients connected at once (each holds up to one request in memory)."""
+    ``max_connections``: clients connected at once (each holds up to one request in memory).
+    ``openpi_chunks``: reply ``actions`` ``(16, D)`` (one sample) instead of ``(K, 16, D)``."""
 
     host: str = "127.0.0.1"
     port: int = 8000
@@ -64,6 +69,7 @@ class ServerConfig:
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
     workers: int = 1
     max_connections: int = 64
+    openpi_chunks: bool = False
 
 
 def observation_spec(predictor: Predictor) -> dict[str, Any]:
@@ -92,8 +98,12 @@ def observation_spec(predictor: Predictor) -> dict[str, Any]:
     }  # fmt: skip
 
 
-def server_metadata(predictor: Predictor) -> dict[str, Any]:
+def server_metadata(predictor: Predictor, openpi_chunks: bool = False) -> dict[str, Any]:
     dims = {"human": HUMAN_ACTION_DIM, "robot": predictor.embodiment.dim}
+    if openpi_chunks:
+        actions_shape, doc = [CHUNK, -1], "one un-normalised chunk (16, D), as openpi policies reply"
+    else:
+        actions_shape, doc = [-1, CHUNK, -1], "un-normalised chunks (samples, 16, D)"
     return {
         "server": "handvla",
         "version": getattr(handvla, "__version__", "0"),
@@ -102,10 +112,10 @@ def server_metadata(predictor: Predictor) -> dict[str, Any]:
         "state_dims": predictor.state_dims,
         "observation": observation_spec(predictor),
         "actions": {
-            "shape": [-1, CHUNK, -1],
+            "shape": actions_shape,
             "dtype": "float32",
             "dims": {k: dims[k] for k in predictor.state_dims},
-            "doc": "un-normalised chunks (samples, 16, D); human: per-step wrist deltas + absolute fingers",
+            "doc": f"{doc}; human: per-step wrist deltas + absolute fingers",
         },
         "num_ddim_steps": predictor.num_ddim_steps,
         "cfg_scale": predictor.cfg_scale,
@@ -139,7 +149,7 @@ class PolicyServer:
     def __init__(self, predictor: Predictor, config: ServerConfig | None = None):
         self.predictor = predictor
         self.config = config or ServerConfig()
-        self.metadata = server_metadata(predictor)
+        self.metadata = server_metadata(predictor, self.config.openpi_chunks)
         self._packed_metadata = packb(self.metadata)
         self._executor = concurrent.futures.ThreadPoolExecutor(
             max_workers=self.config.workers, thread_name_prefix="handvla-infer"
@@ -171,8 +181,12 @@ class PolicyServer:
 
     # -- websocket side -----------------------------------------------------------------------
     def _infer(self, observation: dict[str, Any]) -> tuple[np.ndarray, float]:
+        if self.config.openpi_chunks and observation.get("samples", 1) != 1:
+            raise InputError("this server replies one chunk (--openpi-chunks): samples must be 1")
         start = time.monotonic()
         actions = self.predictor.predict(observation)
+        if self.config.openpi_chunks:
+            actions = actions[0]
         return np.ascontiguousarray(actions, dtype=np.float32), (time.monotonic() - start) * 1000.0
 
     async def _reply_error(self, ws: ServerConnection, message: str) -> None:

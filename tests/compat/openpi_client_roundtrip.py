@@ -7,7 +7,9 @@ openpi-client needs numpy < 2, so this runs in a side venv, not in the project's
     handvla serve --model /tmp/tiny --port 8765 --token T &
     /tmp/oc/bin/python tests/compat/openpi_client_roundtrip.py --port 8765 --api-key T
 
-Exits 0 when the metadata frame, a human and a malformed request behave as documented.
+Exits 0 when the metadata frame, a human and a malformed request behave as documented. With
+``--openpi-chunks`` (against ``handvla serve --openpi-chunks``) it checks instead that openpi's
+``ActionChunkBroker`` replays the served chunk one step at a time.
 """
 
 from __future__ import annotations
@@ -32,12 +34,27 @@ def observation(state_dim: int = 122) -> dict:
     }
 
 
+def check_broker(policy: WebsocketClientPolicy) -> None:
+    from openpi_client.action_chunk_broker import ActionChunkBroker
+
+    obs = {**observation(), "samples": 1, "seed": 3}
+    chunk = policy.infer(obs)["actions"]
+    assert chunk.shape == (16, 102), chunk.shape
+    broker = ActionChunkBroker(policy, action_horizon=6)
+    steps = [broker.infer(obs)["actions"] for _ in range(7)]  # the 7th re-queries the server
+    assert all(step.shape == (102,) for step in steps), [step.shape for step in steps]
+    np.testing.assert_array_equal(np.stack(steps[:6]), chunk[:6])
+    np.testing.assert_array_equal(steps[6], chunk[0])  # same seed: the same new chunk
+    print(f"openpi ActionChunkBroker OK: chunk {chunk.shape}, steps {steps[0].shape}")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8000)
     parser.add_argument("--api-key", default=None)
     parser.add_argument("--wait", type=float, default=60.0, help="seconds to wait for the server")
+    parser.add_argument("--openpi-chunks", action="store_true", help="the server replies one chunk")
     args = parser.parse_args()
 
     deadline = time.monotonic() + args.wait
@@ -50,6 +67,10 @@ def main() -> int:
                 raise
             time.sleep(0.5)
     meta = policy.get_server_metadata()
+    if args.openpi_chunks:
+        assert meta["actions"]["shape"] == [16, -1], meta["actions"]
+        check_broker(policy)
+        return 0
     assert meta["protocol"] == "openpi-websocket-msgpack-numpy", meta
     assert {"image", "instruction", "state", "state_mask", "fov"} <= set(meta["observation"]), meta
     reply = policy.infer(observation())

@@ -145,5 +145,19 @@ def test_connection_limit(tiny_model_dir):
         second.close()
 
 
+def test_openpi_chunks_reply_one_chunk(tiny_model_dir):
+    predictor = Predictor.from_pretrained(tiny_model_dir, num_ddim_steps=2)
+    with (
+        PolicyServer(predictor, ServerConfig(port=0, openpi_chunks=True)) as srv,
+        PolicyClient("127.0.0.1", srv.port) as client,
+    ):
+        assert client.get_server_metadata()["actions"]["shape"] == [16, -1]
+        one = client.infer(_obs(seed=4))["actions"]
+        assert one.shape == (16, 102)
+        np.testing.assert_array_equal(one, predictor.predict(_obs(seed=4))[0])
+        with pytest.raises(PolicyServerError, match="samples must be 1"):
+            client.infer(_obs(samples=2))
+
+
 def test_binds_to_localhost_by_default():
     assert ServerConfig().host == "127.0.0.1"
