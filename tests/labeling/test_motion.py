@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from fractions import Fraction
+
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -160,3 +162,41 @@ def test_hawor_clips_agree_with_single_run(hawor_video_path, tmp_path):
     assert length[1] == pytest.approx(length[0], rel=0.5)
     assert res.K_work[0, 0] == pytest.approx(single.K_work[0, 0], rel=0.1)
     assert ep.kept("right").sum() >= 0.8 * single.episode.kept("right").sum()
+
+
+def _panning(height: int, width: int, n: int, seed: int = 0) -> list[np.ndarray]:
+    """A textured scene the camera pans across (2 px per frame), no hands."""
+    rng = np.random.default_rng(seed)
+    texture = rng.integers(0, 255, (height // 4 + 1, (width + 2 * n) // 4 + 1, 3), dtype=np.uint8)
+    scene = np.kron(texture, np.ones((4, 4, 1), np.uint8))[:height]
+    return [np.ascontiguousarray(scene[:, 2 * t : 2 * t + width]) for t in range(n)]
+
+
+@needs_model
+@pytest.mark.parametrize(
+    ("name", "height", "width", "n", "pts"),
+    [
+        ("three_frames", 120, 160, 3, None),
+        ("portrait_odd", 241, 135, 12, None),
+        ("variable_rate", 120, 160, 12, [0, 30, 70, 100, 160, 190, 200, 240, 300, 310, 350, 400]),
+    ],
+)
+def test_cli_awkward_videos(tmp_path, name, height, width, n, pts):
+    kwargs = {"pts": pts, "time_base": Fraction(1, 1000)} if pts else {}
+    video = write_video(tmp_path / f"{name}.mp4", _panning(height, width, n), fps=30.0, **kwargs)
+    out = tmp_path / "ep.npy"
+    res = CliRunner().invoke(app, ["motion", str(video), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    ep = read_episode(out)
+    assert ep.num_frames == n and np.isfinite(ep.extrinsics).all()
+    assert ep.intrinsics[0, 2] == pytest.approx(width / 2, abs=1.0)  # K at the video's own size
+    assert ep.intrinsics[1, 2] == pytest.approx(height / 2, abs=1.0)
+    assert not ep.kept("right").any() and not ep.kept("left").any()
+
+
+def test_cli_truncated_file(tmp_path):
+    video = write_video(tmp_path / "whole.mp4", _panning(120, 160, 30), fps=30.0)
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(video.read_bytes()[: video.stat().st_size // 2])
+    res = CliRunner().invoke(app, ["motion", str(cut), "--out", str(tmp_path / "x.npy")])
+    assert res.exit_code == 2 and "cut.mp4" in res.output and "Traceback" not in res.output
