@@ -13,9 +13,10 @@ a server that may be unreachable. `hand_landmarker_model` resolves it in this or
 
 **Handedness.** On non-mirrored video the Tasks API labels the subject's hands correctly (measured on
 the VITRA example: the right hand is "Right" on every frame), so frames are not flipped. When two hands
-carry the same label in one frame the higher-scoring one is kept; identities are the sides. Single
-images (`detect_image`) also vote with the mirrored image (`handvla.perception.handedness`); video
-frames do not.
+carry the same label in one frame the higher-scoring one is kept. In video, detections are linked
+into tracks and each track keeps one side (`handvla.perception.hand_tracks`), so a label that flips
+for a few frames does not swap the hands. Single images (`detect_image`) vote with the mirrored image
+instead (`handvla.perception.handedness`).
 
 **Thresholds.** Detection / presence / tracking confidence 0.3: 20/25 right-hand frames on the example
 against 16/25 at 0.5; the rare extra hand it adds is removed later as a short track island.
@@ -32,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handvla.perception.hand_tracks import stable_sides
 from handvla.perception.handedness import mirror_vote as vote_with_mirror
 from handvla.perception.protocols import HandDetections, HandObservation
 
@@ -129,7 +131,7 @@ class MediaPipeHands:
             min_hand_presence_confidence=self.confidence,
             min_tracking_confidence=self.confidence,
         )
-        out: list[dict[str, HandObservation]] = []
+        found: list[list[HandObservation]] = []
         size = (0, 0)
         fps = float(fps) if fps and fps > 0 else 30.0
         landmarker = vision.HandLandmarker.create_from_options(options)
@@ -143,10 +145,10 @@ class MediaPipeHands:
                 result = landmarker.detect_for_video(
                     mp.Image(image_format=mp.ImageFormat.SRGB, data=frame), ms
                 )
-                out.append(_observations(result, size))
+                found.append(_hands(result, size))
         finally:
             landmarker.close()
-        return HandDetections(frames=out, image_size=(int(size[0]), int(size[1])))
+        return HandDetections(frames=stable_sides(found), image_size=(int(size[0]), int(size[1])))
 
 
 def _hands(result, size: tuple[int, int]) -> list[HandObservation]:
@@ -175,10 +177,6 @@ def _one_per_side(hands: list[HandObservation]) -> dict[str, HandObservation]:
         if obs.side not in found or obs.score > found[obs.side].score:
             found[obs.side] = obs
     return found
-
-
-def _observations(result, size: tuple[int, int]) -> dict[str, HandObservation]:
-    return _one_per_side(_hands(result, size))
 
 
 def detect_image(

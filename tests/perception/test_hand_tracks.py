@@ -1,0 +1,52 @@
+import numpy as np
+
+from handvla.perception.hand_tracks import link_tracks, stable_sides
+from handvla.perception.protocols import HandObservation
+
+
+def _hand(x: float, y: float, side: str, score: float = 0.9) -> HandObservation:
+    """A 60 px hand whose palm centre is near (x, y)."""
+    offsets = np.random.default_rng(0).uniform(-30, 30, (21, 2))
+    return HandObservation(side, score, offsets + [x, y], np.zeros(21), np.zeros((21, 3)))
+
+
+def _two_hands_moving(T: int = 12) -> list[list[HandObservation]]:
+    """The right hand moves right from x=300, the left one left from x=200; MediaPipe's order varies."""
+    frames = []
+    for t in range(T):
+        hands = [_hand(300 + 4 * t, 200, "right"), _hand(200 - 4 * t, 210, "left")]
+        frames.append(hands[::-1] if t % 2 else hands)
+    return frames
+
+
+def test_a_swapped_pair_of_labels_does_not_swap_the_hands():
+    frames = _two_hands_moving()
+    for t in (5, 6):  # both labels flipped for two frames
+        frames[t] = [HandObservation("left" if h.side == "right" else "right", 0.6, h.keypoints_2d,
+                                     h.keypoints_z, h.world) for h in frames[t]]  # fmt: skip
+    out = stable_sides(frames)
+    for t, hands in enumerate(out):
+        assert set(hands) == {"left", "right"}
+        assert hands["right"].keypoints_2d[:, 0].mean() > hands["left"].keypoints_2d[:, 0].mean(), t
+        np.testing.assert_allclose(hands["right"].keypoints_2d.mean(0)[0], 300 + 4 * t, atol=15)
+
+
+def test_one_mislabelled_frame_of_a_single_hand_keeps_its_side():
+    frames = [[_hand(100 + 5 * t, 100, "left" if t == 3 else "right")] for t in range(10)]
+    out = stable_sides(frames)
+    assert all(set(hands) == {"right"} for hands in out)
+
+
+def test_tracks_break_on_jumps_and_long_gaps():
+    frames = [[_hand(100, 100, "right")], [_hand(104, 100, "right")], [_hand(600, 400, "left")]]
+    assert link_tracks(frames) == [[(0, 0), (1, 0)], [(2, 0)]]  # a jump of ~500 px starts a new track
+    gap = [[_hand(100, 100, "right")], *([[]] * 3), [_hand(110, 100, "right")]]
+    assert len(link_tracks(gap, max_gap=5)) == 1 and len(link_tracks(gap, max_gap=2)) == 2
+    out = stable_sides(frames)
+    assert set(out[2]) == {"left"}  # a new track keeps its own label
+
+
+def test_two_tracks_claiming_one_side_keep_the_more_confident():
+    frames = [[_hand(100, 100, "right", 0.95), _hand(400, 100, "right", 0.7)] for _ in range(4)]
+    out = stable_sides(frames)
+    assert all(set(h) == {"right"} and h["right"].score == 0.95 for h in out)
