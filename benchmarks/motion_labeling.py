@@ -1,7 +1,8 @@
 """Speed of `handvla.labeling.label_motion`: per-stage seconds and end-to-end fps.
 
 Run: ``.venv/bin/python benchmarks/motion_labeling.py [VIDEO ...]`` (default: the three shared clips).
-Limit the cores with e.g. ``taskset -c 0,1``.
+Limit the cores with e.g. ``taskset -c 0,1``. For a moving camera the SfM's counts follow (keyframes,
+frames registered by PnP, points; `handvla.perception.colmap_poses`).
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ def main(videos: list[Path]) -> None:
         print(f"{video.name}: {T} frames at {res.work_size[1]}x{res.work_size[0]}, "
               f"{'moving' if res.motion.moving else 'static'}; {total:.2f} s = {T / total:.1f} fps; "
               f"stages (s): {stages}")  # fmt: skip
+        if res.poses.info:
+            print("  poses:", ", ".join(f"{k} {v:g}" for k, v in res.poses.info.items()))
 
 
 if __name__ == "__main__":

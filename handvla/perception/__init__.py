@@ -1,6 +1,7 @@
 """Perception for motion labeling: one small Protocol per estimator (`protocols`) and CPU
 implementations: camera motion (`camera_motion`), intrinsics (`intrinsics`), camera poses
-(`colmap_poses`), hands (`mediapipe_hands`, `hand3d`, `masks`) and metric scale (`scale`)."""
+(`colmap_poses` on `klt_tracks`, with `track_registration`), hands (`mediapipe_hands`, `hand3d`,
+`masks`) and metric scale (`scale`)."""
 
 from handvla.perception.protocols import (
     CameraMotionEstimator,

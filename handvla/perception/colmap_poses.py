@@ -1,25 +1,46 @@
-"""Camera poses of a moving camera with pycolmap (SIFT, sequential matching, incremental mapping).
+"""Camera poses of a moving camera: KLT tracks, pycolmap incremental mapping on keyframes, PnP for the rest.
 
-* **Keyframes:** every ``stride``-th frame (plus the last frame) goes into the SfM; the other frames
-  are interpolated (rotation slerp, camera centre linear) between the neighbouring registered
-  keyframes and flagged ``registered = False``. Default ``stride = 1``: on the VITRA example stride 2
-  halves the SfM time but the interpolated frames raise the per-pair rotation error from 0.05° to
-  0.67° median (head motion is not smooth at frame level); ``keyframe_fps`` picks the stride from the
-  frame rate instead when ``stride`` is None.
-* **Masks:** hand masks (255 = hand) are passed to COLMAP so that no feature lies on a hand (without
-  them the mapper builds spurious models and pose flips, ``cpu_motion_feasibility.md`` §4).
+Measured on the shared 2-core machine (CPU seconds, VITRA example: 25 frames at 480x368; HaWoR kitchen:
+121 frames at 480x270). The previous SIFT pipeline (all frames, sequential overlap 10) spent 11.3 s
+extracting, 4.2 s matching and 7.4 s mapping on the example (31.8 + 6.0 + 15.2 s on the kitchen).
+
+* **Front end:** `handvla.perception.klt_tracks` (hands masked, about 1 s for the example). The
+  keyframes' track observations are written into a COLMAP database as keypoints; keyframe pairs up to
+  ``overlap`` keyframes apart (default 10; 5 sent the kitchen focal to 420 px against 271-281) are
+  matched by their shared tracks and verified by a fundamental matrix (OpenCV ``USAC_FAST``,
+  ``F_THRESHOLD_PX`` = 0.5 px, at most 200 iterations, deterministic). COLMAP's
+  ``estimate_two_view_geometry`` took 5.5 s for the example's 195 pairs; OpenCV's plain RANSAC at 1 px
+  ran to its iteration cap on the kitchen's 434 pairs (5.9 s), ``USAC_FAST`` took 2.4 s with 1000
+  iterations and 1.3 s with 200 (2 % fewer inliers; example focal 220.3 -> 219.9 px). At 1 px
+  ``USAC_FAST`` gave the kitchen a focal of 443 px instead of 271 (the SIFT pipeline's 270.8).
+* **Keyframes:** chosen by parallax (`select_keyframes`) when ``stride`` is None (default), else every
+  ``stride``-th frame. Mapping cost grows faster than the number of images: 5.1 s for all 25 example
+  frames, 1.3 s for 13, 0.8 s for 9 (the parallax rule picks 9 there, 54 of the kitchen's 121).
+* **Other frames:** registered by PnP against the 3D points of the tracks they share with the model
+  (`handvla.perception.track_registration`, ``registered`` True); tracks the model has no point for are
+  triangulated from all registered frames as extra scene points for the metric scale. Frames PnP
+  cannot place are interpolated (rotation slerp, camera centre linear, held constant outside) and
+  flagged ``registered = False``.
+* **Mapper:** ``MAPPER_OPTIONS`` (global BA at 1.5x growth, capped BA iterations): with all 25 example
+  frames mapping went from 5.5 s to 2.6 s with the same rotations (0.06°) and a focal within 0.3 px.
+  ``multiple_models`` stays on (off saved 1.3 s on the kitchen, but a later, larger model would be
+  lost). Reproducible: fixed seeds (``random_seed = 0``), deterministic verification and one mapping
+  thread (``num_threads``): with two, 1 of 8 runs under CPU contention gave the example a focal of
+  219.81 px instead of 219.90 from identical tracks, and one thread costs no measurable time (COLMAP's
+  BA runs single-threaded below 50,000 residuals anyway).
 * **Camera:** one shared camera; ``SIMPLE_PINHOLE`` with the focal self-calibrated (principal point
   fixed at the image centre) when no K is given, else ``PINHOLE`` with K held fixed.
-* **Failures:** the largest model is used. Keyframes it does not register are interpolated from the
-  registered ones like the non-keyframes (held constant beyond the first / last registered one) and
-  flagged. When no model is found, `SfMError` is raised.
-* **Frame:** world = the first frame's camera (up to the SfM's arbitrary scale; `CameraPoses.metric`
+* **Failures:** the largest model is used; when no model is found, `SfMError` is raised.
+* **Frame:** world = the first registered camera (up to the SfM's arbitrary scale; `CameraPoses.metric`
   False until `handvla.perception.scale` sets the scale).
+
+Result on the example (`benchmarks/motion_accuracy.py`, SIFT pipeline on the same tree in brackets):
+focal 219.90 px against 218.32 (220.36), per-pair rotation error 0.056° median (0.059°), path -8.5 %
+(-9.4 %), right wrist 2.96 cm (2.94 cm); the focal is identical run to run; poses 1.5-2.3 s (16-53 s).
 """
 
 from __future__ import annotations
 
-import os
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -29,7 +50,20 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from handvla.geometry import invert_se3
+from handvla.perception.klt_tracks import FeatureTracks, select_keyframes, track_features
 from handvla.perception.protocols import CameraPoses
+from handvla.perception.track_registration import register_frame, triangulate_tracks
+
+F_THRESHOLD_PX = 0.5
+MIN_MATCHES = 15
+MAPPER_OPTIONS = {
+    "ba_global_frames_ratio": 1.5,
+    "ba_global_points_ratio": 1.5,
+    "ba_global_max_num_iterations": 20,
+    "ba_local_max_num_iterations": 10,
+    "ba_global_max_refinements": 1,
+    "ba_local_max_refinements": 1,
+}
 
 
 class SfMError(RuntimeError):
@@ -70,119 +104,157 @@ def keyframe_indices(num_frames: int, stride: int) -> np.ndarray:
 
 
 class ColmapPoses:
-    """`CameraPoseEstimator` with pycolmap (see the module docstring)."""
+    """`CameraPoseEstimator` with KLT tracks and pycolmap (see the module docstring)."""
 
     def __init__(
         self,
-        stride: int | None = 1,
-        keyframe_fps: float = 15.0,
-        max_features: int = 2048,
+        stride: int | None = None,
         overlap: int = 10,
-        num_threads: int | None = None,
+        max_corners: int = 1000,
+        min_pnp_points: int = 12,
+        num_threads: int = 1,
         workdir: str | Path | None = None,
     ):
         self.stride = stride
-        self.keyframe_fps = float(keyframe_fps)
-        self.max_features = int(max_features)
         self.overlap = int(overlap)
-        self.num_threads = int(num_threads or os.cpu_count() or 1)
+        self.max_corners = int(max_corners)
+        self.min_pnp_points = int(min_pnp_points)
+        self.num_threads = int(num_threads)
         self.workdir = workdir
-
-    def stride_for(self, fps: float) -> int:
-        if self.stride is not None:
-            return max(int(self.stride), 1)
-        return max(int(round((fps or 30.0) / self.keyframe_fps)), 1)
 
     def __call__(
         self,
         frames: Sequence[np.ndarray],
-        masks: Sequence[np.ndarray | None],
+        masks: Sequence[np.ndarray | None] | None,
         K: np.ndarray | None,
         fps: float = 30.0,
     ) -> CameraPoses:
+        """Poses of ``frames`` (``fps`` is part of the estimator protocol; keyframes follow parallax)."""
         import pycolmap
 
         pycolmap.logging.minloglevel = 2  # COLMAP logs every image at INFO level
 
-        T = len(frames)
         h, w = frames[0].shape[:2]
-        keys = keyframe_indices(T, self.stride_for(fps))
+        tracks = track_features(frames, masks, max_corners=self.max_corners)
+        if self.stride is None:
+            keys = select_keyframes(tracks, w)
+        else:
+            keys = keyframe_indices(len(frames), self.stride)
         with tempfile.TemporaryDirectory(dir=self.workdir) as tmp:
             root = Path(tmp)
-            img_dir, mask_dir, out_dir = root / "images", root / "masks", root / "sparse"
-            for d in (img_dir, mask_dir, out_dir):
-                d.mkdir()
-            names = []
-            for t in keys:
-                name = f"{t:06d}.jpg"
-                names.append(name)
-                cv2.imwrite(
-                    str(img_dir / name),
-                    cv2.cvtColor(frames[t], cv2.COLOR_RGB2BGR),
-                    [cv2.IMWRITE_JPEG_QUALITY, 95],
-                )
-                m = masks[t] if masks is not None else None
-                keep = (
-                    np.full((h, w), 255, np.uint8) if m is None else np.where(m > 0, 0, 255).astype(np.uint8)
-                )
-                cv2.imwrite(str(mask_dir / f"{name}.png"), keep)
-            db = root / "db.db"
-            reader = pycolmap.ImageReaderOptions()
-            reader.mask_path = str(mask_dir)
-            if K is None:
-                reader.camera_model = "SIMPLE_PINHOLE"
-                reader.camera_params = f"{1.2 * max(h, w):.3f},{w / 2:.3f},{h / 2:.3f}"
-            else:
-                reader.camera_model = "PINHOLE"
-                reader.camera_params = ",".join(f"{v:.6f}" for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-            extraction = pycolmap.FeatureExtractionOptions()
-            extraction.num_threads = self.num_threads
-            extraction.sift.max_num_features = self.max_features
-            pycolmap.extract_features(
-                db, img_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu,
-            )  # fmt: skip
-            pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = self.overlap
-            # one matching thread and a fixed seed: the RANSAC of the two-view geometries is then
-            # reproducible (with several threads the pairs draw from the generator in any order)
-            matching = pycolmap.FeatureMatchingOptions()
-            matching.num_threads = 1
-            pycolmap.set_random_seed(0)
-            pycolmap.match_sequential(
-                db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
-            )
+            img_dir, out_dir = root / "images", root / "sparse"
+            img_dir.mkdir()
+            out_dir.mkdir()
+            db_path = root / "db.db"
+            self._write_database(pycolmap, db_path, img_dir, tracks, keys, (h, w), K)
             options = pycolmap.IncrementalPipelineOptions()
             options.num_threads = self.num_threads
             options.ba_refine_focal_length = K is None
             options.ba_refine_principal_point = False
             options.ba_refine_extra_params = False
+            options.extract_colors = False
             options.random_seed = 0
-            models = pycolmap.incremental_mapping(db, img_dir, out_dir, options=options)
+            for key, value in MAPPER_OPTIONS.items():
+                setattr(options, key, value)
+            models = pycolmap.incremental_mapping(db_path, img_dir, out_dir, options=options)
         if not models:
             raise SfMError(f"COLMAP found no reconstruction in {len(keys)} keyframes")
         rec = max(models.values(), key=lambda r: r.num_reg_images())
-        return _poses_from(rec, T, K)
+        poses = _poses_from(rec, tracks, K, self.min_pnp_points, (h, w))
+        poses.info.update(
+            models=float(len(models)), keyframes=float(len(keys)), tracks=float(tracks.num_tracks)
+        )
+        return poses
+
+    def _write_database(self, pycolmap, db_path, img_dir, tracks: FeatureTracks, keys, size, K) -> None:
+        h, w = size
+        names = [f"{t:06d}.png" for t in keys]
+        blank = np.zeros((h, w), np.uint8)  # COLMAP reads only the size: features come from the tracks
+        for name in names:
+            cv2.imwrite(str(img_dir / name), blank)
+        reader = pycolmap.ImageReaderOptions()
+        if K is None:
+            reader.camera_model = "SIMPLE_PINHOLE"
+            reader.camera_params = f"{1.2 * max(h, w):.3f},{w / 2:.3f},{h / 2:.3f}"
+        else:
+            reader.camera_model = "PINHOLE"
+            reader.camera_params = ",".join(f"{v:.6f}" for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+        pycolmap.Database.open(str(db_path)).close()
+        pycolmap.import_images(db_path, img_dir, pycolmap.CameraMode.SINGLE, names, reader)
+        db = pycolmap.Database.open(str(db_path))
+        try:
+            image_ids = {im.name: im.image_id for im in db.read_all_images()}
+            ids = [image_ids[name] for name in names]
+            for image_id, t in zip(ids, keys, strict=True):
+                db.write_keypoints(image_id, (tracks.xy[t] + 0.5).astype(np.float32))  # COLMAP: centres at .5
+            for a in range(len(keys)):
+                for b in range(a + 1, min(a + 1 + self.overlap, len(keys))):
+                    ia, ib = tracks.shared(keys[a], keys[b])
+                    if len(ia) < MIN_MATCHES:
+                        continue
+                    matches = np.stack([ia, ib], axis=1).astype(np.uint32)
+                    F, inl = cv2.findFundamentalMat(
+                        tracks.xy[keys[a]][ia],
+                        tracks.xy[keys[b]][ib],
+                        cv2.USAC_FAST,
+                        F_THRESHOLD_PX,
+                        0.999,
+                        200,
+                    )
+                    if F is None or F.shape != (3, 3) or int(inl.sum()) < MIN_MATCHES:
+                        continue
+                    geometry = pycolmap.TwoViewGeometry()
+                    geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+                    geometry.F = F
+                    geometry.inlier_matches = matches[inl[:, 0] > 0]
+                    db.write_matches(ids[a], ids[b], matches)
+                    db.write_two_view_geometry(ids[a], ids[b], geometry)
+        finally:
+            db.close()
 
 
-def _poses_from(rec, T: int, K: np.ndarray | None) -> CameraPoses:
+def _poses_from(rec, tracks: FeatureTracks, K: np.ndarray | None, min_pnp_points: int, size) -> CameraPoses:
+    T = len(tracks.ids)
+    h, w = size
     ext = np.tile(np.eye(4), (T, 1, 1))
     known = np.zeros(T, dtype=bool)
+    track_xyz: dict[int, np.ndarray] = {}
     for image in rec.images.values():
         if not image.has_pose:
             continue
         t = int(Path(image.name).stem)
         ext[t, :3, :] = image.cam_from_world().matrix()
         known[t] = True
+        for k, p in enumerate(image.points2D):
+            if p.has_point3D():
+                track_xyz[int(tracks.ids[t][k])] = rec.points3D[p.point3D_id].xyz
     if not known.any():
         raise SfMError("COLMAP registered no image")
+    focal = float(next(iter(rec.cameras.values())).params[0]) if K is None else None
+    K_used = np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1.0]]) if K is None else K
+    keyframes_registered = int(known.sum())
+    guess = interpolate_poses(ext, known)
+    for t in np.flatnonzero(~known):
+        pose = register_frame(tracks.xy[t] + 0.5, tracks.ids[t], track_xyz, K_used, guess[t], min_pnp_points)
+        if pose is not None:
+            ext[t], known[t] = pose, True
+    observations: dict[int, list[tuple[int, np.ndarray]]] = {}
+    for t in np.flatnonzero(known):
+        for i, xy in zip(tracks.ids[t].tolist(), tracks.xy[t] + 0.5, strict=True):
+            if i not in track_xyz:
+                observations.setdefault(i, []).append((int(t), xy))
+    extra = triangulate_tracks(observations, ext, K_used)
     first = int(np.flatnonzero(known)[0])
     first_pose = ext[first].copy()  # world := the first registered camera: X_new = first_pose · X_old
     ext[known] = ext[known] @ invert_se3(first_pose)
     ext = interpolate_poses(ext, known)
-    cam = next(iter(rec.cameras.values()))
-    focal = float(cam.params[0]) if K is None else None
     pts = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
+    pts = np.concatenate([pts, extra])
     pts = pts @ first_pose[:3, :3].T + first_pose[:3, 3] if pts.size else pts
-    info = {"registered_keyframes": float(known.sum()), "points": float(len(pts)), "models": 1.0}
+    info = {
+        "registered_keyframes": float(keyframes_registered),
+        "pnp_frames": float(known.sum() - keyframes_registered),
+        "points": float(len(pts)),
+        "track_points": float(len(extra)),
+    }
     return CameraPoses(extrinsics=ext, registered=known, focal=focal, points_world=pts, info=info)

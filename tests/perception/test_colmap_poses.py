@@ -1,0 +1,162 @@
+"""KLT tracks, keyframes, PnP, triangulation and the KLT + COLMAP + PnP camera poses on generated scenes."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from handvla.geometry import geodesic_angle, intrinsics_matrix, invert_se3
+from handvla.perception.colmap_poses import ColmapPoses
+from handvla.perception.klt_tracks import FeatureTracks, select_keyframes, track_features
+from handvla.perception.track_registration import register_frame, triangulate_tracks
+
+H, W = 240, 320
+K = intrinsics_matrix(200.0, 200.0, W / 2, H / 2)
+# Planes n·X = d in world coordinates: a back wall, floor, ceiling and two side faces (with 3 planes and
+# the slow motion below, the focal is not observable: even COLMAP's SIFT pipeline found 1200 px)
+PLANES = [
+    (np.array([0.0, 0.0, 1.0]), 4.0),
+    (np.array([0.0, 1.0, 0.0]), 0.8),
+    (np.array([1.0, 0.0, 0.4]), 1.3),
+    (np.array([-1.0, 0.0, 0.5]), 1.2),
+    (np.array([0.0, -1.0, 0.3]), 0.9),
+]
+
+
+def _texture(seed: int, size: int = 512) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (size, size)).astype(np.float32), (0, 0), 2)
+    return np.clip((img - img.mean()) * 5 + 128, 0, 255).astype(np.uint8)
+
+
+def _render(c2w: np.ndarray, textures: list[np.ndarray]) -> np.ndarray:
+    """Each pixel shows the nearest plane, textured by its (wrapped) in-plane coordinates."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ c2w[:3, :3].T
+    centre = c2w[:3, 3]
+    best, out = np.full((H, W), np.inf), np.zeros((H, W), np.uint8)
+    for (n, d), tex in zip(PLANES, textures, strict=True):
+        n, d = n / np.linalg.norm(n), d / np.linalg.norm(n)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (d - centre @ n) / (rays @ n)
+        s = np.where(np.isfinite(s) & (s > 0), s, np.inf)
+        pts = centre + rays * np.where(np.isfinite(s), s, 0.0)[..., None]
+        a = np.cross(n, [0.3, 0.5, 0.8])
+        a /= np.linalg.norm(a)
+        b = np.cross(n, a)
+        tu = (pts @ a * 120).astype(np.float32) % tex.shape[1]
+        tv = (pts @ b * 120).astype(np.float32) % tex.shape[0]
+        img = cv2.remap(tex, tu, tv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        closer = s < best
+        out[closer], best[closer] = img[closer], s[closer]
+    return np.repeat(out[..., None], 3, axis=2)
+
+
+def _scene(
+    rotation: list[float], translation: list[float], n: int = 16
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Frames and world→camera poses of a camera rotating and moving at constant speed."""
+    textures = [_texture(k) for k in range(len(PLANES))]
+    c2w = np.tile(np.eye(4), (n, 1, 1))
+    for t in range(n):
+        c2w[t, :3, :3] = cv2.Rodrigues(np.array(rotation) * t)[0]
+        c2w[t, :3, 3] = np.array(translation) * t
+    return [_render(c2w[t], textures) for t in range(n)], invert_se3(c2w)
+
+
+@pytest.fixture(scope="module")
+def slow_scene():
+    return _scene([0.004, 0.012, 0.002], [0.025, -0.004, 0.01])
+
+
+@pytest.fixture(scope="module")
+def fast_scene():
+    return _scene([0.01, 0.03, 0.0], [0.04, 0.01, 0.02])
+
+
+def _rel(R: np.ndarray) -> np.ndarray:
+    return R[1:] @ np.swapaxes(R[:-1], 1, 2)
+
+
+def test_tracks_follow_the_image_and_avoid_masks():
+    tex = _texture(7)
+    frames = [
+        np.repeat(tex[40 + 2 * t : 280 + 2 * t, 60 + 3 * t : 380 + 3 * t, None], 3, axis=2) for t in range(6)
+    ]
+    mask = np.zeros((H, W), np.uint8)
+    mask[:, :100] = 255
+    tracks = track_features(frames, [mask] * 6)
+    assert isinstance(tracks, FeatureTracks) and tracks.num_tracks > 100
+    ia, ib = tracks.shared(0, 5)
+    assert len(ia) > 100
+    np.testing.assert_allclose(
+        np.median(tracks.xy[0][ia] - tracks.xy[5][ib], axis=0), [15.0, 10.0], atol=0.05
+    )
+    # nothing on the "hand" (new corners may move by up to the 3 px sub-pixel search radius)
+    assert all((xy[:, 0] >= 96.5).all() for xy in tracks.xy)
+    assert np.mean(np.concatenate(tracks.xy)[:, 0] < 100) < 0.01
+    assert all(np.all(np.diff(ids) > 0) for ids in tracks.ids)
+
+
+def test_select_keyframes_by_flow_and_gap():
+    # one track moving 1 px per frame (frames 0-9), then a static stretch (frames 10-29)
+    xs = np.concatenate([np.arange(10.0), np.full(20, 9.0)])
+    tracks = FeatureTracks(ids=[np.array([0])] * 30, xy=[np.array([[x, 0.0]]) for x in xs], num_tracks=1)
+    keys = select_keyframes(tracks, width=100, min_flow=0.03, max_gap=6)
+    assert keys.tolist() == [0, 3, 6, 9, 15, 21, 27, 29]
+    lost = FeatureTracks(ids=[np.array([0, 1]), np.array([1, 2]), np.array([2, 3])],
+                         xy=[np.zeros((2, 2))] * 3, num_tracks=4)  # fmt: skip
+    assert select_keyframes(lost, width=100).tolist() == [0, 1, 2]  # half the tracks lost each frame
+
+
+def test_colmap_poses_known_K(slow_scene):
+    frames, ext = slow_scene
+    poses = ColmapPoses()(frames, [None] * len(frames), K)
+    assert poses.registered.all() and poses.focal is None and not poses.metric
+    assert poses.info["pnp_frames"] > 0 and poses.info["keyframes"] < len(frames)
+    err = np.degrees(geodesic_angle(_rel(poses.extrinsics[:, :3, :3]), _rel(ext[:, :3, :3])))
+    assert np.median(err) < 0.1 and err.max() < 0.3
+    centres = invert_se3(poses.extrinsics)[:, :3, 3]  # world = camera 0
+    truth = (invert_se3(ext)[:, :3, 3] - invert_se3(ext)[0, :3, 3]) @ invert_se3(ext[0])[:3, :3]
+    scale = np.linalg.norm(truth[-1]) / np.linalg.norm(centres[-1])
+    np.testing.assert_allclose(centres * scale, truth, atol=0.02 * np.linalg.norm(truth[-1]))
+    assert len(poses.points_world) > 100
+
+
+def test_colmap_poses_self_calibrates_reproducibly(fast_scene):
+    frames, ext = fast_scene
+    a = ColmapPoses()(frames, [None] * len(frames), None)
+    b = ColmapPoses()(frames, [None] * len(frames), None)
+    assert a.focal == pytest.approx(200.0, rel=0.03)
+    assert a.focal == b.focal
+    np.testing.assert_array_equal(a.extrinsics, b.extrinsics)
+    err = np.degrees(geodesic_angle(_rel(a.extrinsics[:, :3, :3]), _rel(ext[:, :3, :3])))
+    assert np.median(err) < 0.2
+
+
+def _projections(X: np.ndarray, ext: np.ndarray) -> np.ndarray:
+    cam = X @ ext[:3, :3].T + ext[:3, 3]
+    return cam[:, :2] / cam[:, 2:] * K[0, 0] + K[:2, 2]
+
+
+def test_register_frame_and_triangulate_tracks():
+    rng = np.random.default_rng(3)
+    X = rng.uniform([-1, -1, 3], [1, 1, 5], (60, 3))
+    exts = np.tile(np.eye(4), (3, 1, 1))
+    for t in range(3):
+        exts[t, :3, :3] = cv2.Rodrigues(np.array([0.0, 0.05 * t, 0.01 * t]))[0]
+        exts[t, :3, 3] = [-0.2 * t, 0.02 * t, 0.0]
+    ids = np.arange(60)
+    xy = _projections(X, exts[2]) + rng.normal(0, 0.2, (60, 2))
+    xy[:5] += 40.0  # outliers
+    pose = register_frame(xy, ids, dict(enumerate(X)), K, exts[1])
+    assert pose is not None
+    assert np.degrees(geodesic_angle(pose[:3, :3], exts[2, :3, :3])) < 0.1
+    np.testing.assert_allclose(pose[:3, 3], exts[2, :3, 3], atol=0.02)
+    assert register_frame(xy, ids, {i: X[i] for i in range(8)}, K, exts[1]) is None  # too few points
+    obs = {i: [(t, _projections(X[i : i + 1], exts[t])[0]) for t in range(3)] for i in range(60)}
+    obs[60] = obs[0][:2]  # two views only: dropped
+    obs[61] = [(t, xy + [0.0, 10.0 * t]) for t, xy in obs[1]]  # inconsistent: dropped
+    pts = triangulate_tracks(obs, exts, K)
+    np.testing.assert_allclose(pts, X, atol=1e-6)
