@@ -1,7 +1,8 @@
 """The work on one video: motion labeling -> segmentation -> captioning -> episodes.
 
 Every stage writes its result atomically under ``DATASET_DIR/work/{video}/`` and is skipped when that
-result exists, so a rerun after a crash redoes only what was not finished. The episodes of a video
+result exists, so a rerun after a crash redoes only what was not finished (the motion stage also
+records its settings and is redone, with the stages after it, when they changed). The episodes of a video
 are written last; a ``done.json`` marker written after them is what makes the video finished
 (episodes of an unfinished video are removed and rewritten on the next run).
 """
@@ -23,6 +24,7 @@ from handvla.labeling.segment import Segment, SegmentConfig, segment_hand
 
 WORK_DIR = "work"
 DONE_FILE = "done.json"
+MOTION_SETTINGS_FILE = "motion-settings.json"
 
 
 @dataclass
@@ -59,10 +61,27 @@ def is_done(dataset: DatasetDir, video_name: str) -> bool:
     return (_stage_dir(dataset, video_name) / DONE_FILE).is_file()
 
 
+def _motion_key(settings: ProcessSettings) -> dict[str, Any]:
+    """The settings the motion stage depends on (recorded next to its cached result)."""
+    return {
+        "intrinsics": settings.intrinsics,
+        "fov_deg": settings.fov_deg,
+        "clip_seconds": settings.clip_seconds,
+        "overlap_seconds": settings.overlap_seconds,
+    }
+
+
 def _motion(video: Path, work: Path, settings: ProcessSettings, timings: dict, notes: list) -> Any:
-    path = work / "motion.npy"
+    """The cached motion episode, unless it was made with other motion settings (then it is redone
+    and the later stages' caches are dropped); a cache without recorded settings is kept."""
+    path, key_path = work / "motion.npy", work / MOTION_SETTINGS_FILE
+    key = _motion_key(settings)
     if path.is_file():
-        return read_episode(path)
+        if not key_path.is_file() or json.loads(key_path.read_text()) == key:
+            return read_episode(path)
+        notes.append("motion settings changed since the cached motion: relabelled")
+        for stale in (path, work / "segments.json", work / "captions.json"):
+            stale.unlink(missing_ok=True)
     from handvla.labeling.motion import MotionOptions, label_motion
 
     options = MotionOptions(
@@ -76,6 +95,7 @@ def _motion(video: Path, work: Path, settings: ProcessSettings, timings: dict, n
         timings[f"motion.{name}"] = seconds
     notes.extend(result.notes)
     write_episode(path, result.episode)
+    atomic_write_text(key_path, json.dumps(key))
     return result.episode
 
 

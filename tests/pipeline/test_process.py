@@ -75,6 +75,42 @@ def test_an_unfinished_video_is_redone_and_a_bad_one_recorded(tmp_path):
     assert all(c.valid for c in validate_paths(DatasetDir.open(out).episode_files()))
 
 
+def test_changed_motion_settings_relabel_an_unfinished_video(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    from handvla.labeling import motion as motion_module
+    from handvla.pipeline.video_job import MOTION_SETTINGS_FILE
+
+    video = _video(tmp_path / "v.mp4")
+    calls = []
+
+    def fake_label_motion(path, options):
+        calls.append(options)
+        episode = make_synthetic_episode(60, seed=len(calls), both_hands=True, caption_status="none")
+        episode = episode.replace(video_decode_frame=np.arange(60), video_name="v")
+        return SimpleNamespace(episode=episode, timings={}, notes=[])
+
+    monkeypatch.setattr(motion_module, "label_motion", fake_label_motion)
+    out = tmp_path / "ds"
+    work = out / WORK_DIR / "v"
+
+    def run(settings):
+        (record,) = process([video], out, settings, name="test", progress=False)
+        assert record.status == "done", record
+        return record
+
+    run(ProcessSettings())
+    assert len(calls) == 1 and json.loads((work / MOTION_SETTINGS_FILE).read_text())["clip_seconds"] == 20.0
+    (work / "done.json").unlink()  # unfinished: the caches are used again ...
+    run(ProcessSettings())
+    assert len(calls) == 1
+    (work / "done.json").unlink()  # ... unless the motion settings changed
+    record = run(ProcessSettings(clip_seconds=5.0, overlap_seconds=1.0))
+    assert len(calls) == 2 and calls[1].clip_seconds == 5.0
+    assert any("relabelled" in n for n in record.notes)
+    assert json.loads((work / MOTION_SETTINGS_FILE).read_text())["clip_seconds"] == 5.0
+
+
 def _episodes(out) -> dict[str, dict]:
     """Every episode of a dataset directory, as its fields (arrays compared with np.array_equal)."""
     return {f.name: read_episode(f).to_dict() for f in DatasetDir.open(out).episode_files()}
