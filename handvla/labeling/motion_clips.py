@@ -46,6 +46,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from handvla.geometry import geodesic_angle, invert_se3, make_se3
+from handvla.hands.rotation_fit import chordal_mean
 from handvla.perception.colmap_poses import interpolate_poses
 
 
@@ -134,12 +135,6 @@ def crossfade_weights(spans: Sequence[ClipSpan], num_frames: int) -> np.ndarray:
     return weights
 
 
-def _chordal_mean(rotations: np.ndarray) -> np.ndarray:
-    u, _, vt = np.linalg.svd(rotations.sum(axis=0))
-    d = np.sign(np.linalg.det(u @ vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
-
-
 def align_clip(
     prev_c2w: np.ndarray, clip_c2w: np.ndarray, estimate_scale: bool, min_spread: float = 0.02
 ) -> ClipAlignment:
@@ -148,7 +143,7 @@ def align_clip(
     ``estimate_scale`` (see the module docstring)."""
     prev_c2w = np.asarray(prev_c2w, dtype=np.float64)
     clip_c2w = np.asarray(clip_c2w, dtype=np.float64)
-    R = _chordal_mean(prev_c2w[:, :3, :3] @ np.swapaxes(clip_c2w[:, :3, :3], 1, 2))
+    R = chordal_mean(prev_c2w[:, :3, :3] @ np.swapaxes(clip_c2w[:, :3, :3], 1, 2))
     a = prev_c2w[:, :3, 3]
     b = clip_c2w[:, :3, 3] @ R.T
     da, db = a - a.mean(axis=0), b - b.mean(axis=0)
@@ -164,11 +159,8 @@ def align_clip(
     aligned = invert_se3(apply_alignment(invert_se3(clip_c2w), alignment))
     rot_err = np.degrees(geodesic_angle(aligned[:, :3, :3], prev_c2w[:, :3, :3]))
     centre_err = np.linalg.norm(aligned[:, :3, 3] - a, axis=1)
-    return ClipAlignment(
-        transform=alignment.transform,
-        scale=scale,
-        measured_scale=measured,
-        overlap_frames=len(prev_c2w),
+    return dataclasses.replace(
+        alignment,
         rotation_residual_deg=float(np.median(rot_err)),
         center_residual=float(np.median(centre_err)),
     )

@@ -22,7 +22,8 @@ DEFAULT_MOTION_THRESHOLD = 0.0015
 DEFAULT_MOTION_PERCENTILE = 75.0
 
 
-def _gray(frame: np.ndarray) -> np.ndarray:
+def gray_frame(frame: np.ndarray) -> np.ndarray:
+    """A contiguous uint8 grey image of an RGB ``(H, W, 3)`` (or already grey) frame."""
     if frame.ndim == 2:
         return np.ascontiguousarray(frame)
     return np.ascontiguousarray(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY))
@@ -65,7 +66,8 @@ class FlowCameraMotion:
         width = frames[0].shape[1]
         flows = []
         for t in starts:
-            p0, p1 = track_pair(_gray(frames[t]), _gray(frames[t + 1]), None if masks is None else masks[t])
+            mask = None if masks is None else masks[t]
+            p0, p1 = track_pair(gray_frame(frames[t]), gray_frame(frames[t + 1]), mask)
             flows.append(
                 float(np.median(np.linalg.norm(p1 - p0, axis=1))) / width if len(p0) >= 8 else np.nan
             )
@@ -85,7 +87,7 @@ def klt_rotations(
     n = len(frames)
     rots = np.broadcast_to(np.eye(3), (max(n - 1, 0), 3, 3)).copy()
     ok = np.zeros(max(n - 1, 0), dtype=bool)
-    grays = [_gray(f) for f in frames]
+    grays = [gray_frame(f) for f in frames]
     for t in range(n - 1):
         p0, p1 = track_pair(grays[t], grays[t + 1], None if masks is None else masks[t])
         if len(p0) < 15:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from handvla.perception.handedness import log_odds_right
 from handvla.perception.protocols import HandObservation
 
 PALM = (0, 5, 9, 13, 17)
@@ -34,12 +35,6 @@ class _Track:
     members: list[tuple[int, int]] = field(default_factory=list)  # (frame, index in that frame)
     last: HandObservation | None = None
     last_frame: int = -1
-
-
-def _log_odds(obs: HandObservation) -> float:
-    s = float(np.clip(obs.score, 1e-3, 1 - 1e-3))
-    value = float(np.log(s / (1 - s)))
-    return value if obs.side == "right" else -value
 
 
 def _centre(obs: HandObservation) -> np.ndarray:
@@ -85,7 +80,7 @@ def stable_sides(
     """Per frame, at most one hand per side, each side decided per track (module docstring)."""
     out: list[dict[str, HandObservation]] = [{} for _ in frames]
     for members in link_tracks(frames, gate, max_gap):
-        evidence = sum(_log_odds(frames[t][i]) for t, i in members)
+        evidence = sum(log_odds_right(frames[t][i]) for t, i in members)
         side = "right" if evidence >= 0 else "left"
         for t, i in members:
             obs = dataclasses.replace(frames[t][i], side=side)

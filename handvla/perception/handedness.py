@@ -35,7 +35,8 @@ MIN_BOX_IOU = 0.5
 _EPS = 1e-4
 
 
-def _log_odds_right(obs: HandObservation) -> float:
+def log_odds_right(obs: HandObservation) -> float:
+    """``log(p / (1 - p))`` of the hand being a right hand, from its label and score."""
     p = min(max(obs.score if obs.side == "right" else 1.0 - obs.score, _EPS), 1.0 - _EPS)
     return math.log(p / (1.0 - p))
 
@@ -73,7 +74,7 @@ def mirror_vote(
             out.append(obs)
             continue
         twin = twins[int(np.argmax(ious))]
-        log_odds = 0.5 * (_log_odds_right(obs) + _log_odds_right(twin))
+        log_odds = 0.5 * (log_odds_right(obs) + log_odds_right(twin))
         p_right = 1.0 / (1.0 + math.exp(-log_odds))
         side = "right" if log_odds > 0 else "left"
         chosen = obs if side == obs.side else twin

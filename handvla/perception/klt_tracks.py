@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from handvla.perception.camera_motion import gray_frame
+
 _SUBPIX = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 20, 0.03)
 _LK_STOP = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 10, 0.03)
 
@@ -44,10 +46,6 @@ class FeatureTracks:
         """Indices into frame ``a``'s and frame ``b``'s observations of the tracks seen in both."""
         _, ia, ib = np.intersect1d(self.ids[a], self.ids[b], assume_unique=True, return_indices=True)
         return ia, ib
-
-
-def _gray(frame: np.ndarray) -> np.ndarray:
-    return frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
 
 
 def track_features(
@@ -69,7 +67,7 @@ def track_features(
     next_id = 0
     prev = None
     for t, frame in enumerate(frames):
-        gray = np.ascontiguousarray(_gray(frame))
+        gray = np.ascontiguousarray(gray_frame(frame))
         h, w = gray.shape
         mask = None if masks is None else masks[t]
         if prev is not None and len(pts):
