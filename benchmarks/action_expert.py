@@ -115,10 +115,11 @@ def predictor_latency(device: torch.device, warmup: int, runs: int, sample_times
 
     import numpy as np
 
-    from handvla.model.checkpoints import from_pretrained, init_model
+    from handvla.model import VLA
+    from handvla.model.checkpoints import init_model
 
     with tempfile.TemporaryDirectory() as tmp:
-        model = from_pretrained(init_model("tiny", f"{tmp}/tiny"))[0].to(device)
+        model = VLA.from_pretrained(init_model("tiny", f"{tmp}/tiny")).to(device)
     rng = np.random.default_rng(0)
     image = rng.integers(0, 255, (368, 480, 3), dtype=np.uint8)
     state, smask = np.zeros(212, np.float32), np.zeros(212, bool)

@@ -16,8 +16,6 @@ dimension, or statistics of another kind than expected is an error at load time.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +24,7 @@ from typing import Literal
 import numpy as np
 
 from handvla.actions.layout import HAND_DIM, HUMAN_STATE_HAND_DIM, SIDES, XHAND_HAND_DIM
+from handvla.episodes.atomic import atomic_write_text
 
 EPS = 1e-7
 MISSING_LEFT_FILL = 1e-4
@@ -114,18 +113,7 @@ class Statistics:
 
     def save(self, path: str | Path) -> None:
         """Write the official JSON layout atomically."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(self.to_json(), f, indent=1)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write_text(path, json.dumps(self.to_json(), indent=1))
 
     @classmethod
     def from_json(cls, raw: dict, source: str = "statistics") -> Statistics:

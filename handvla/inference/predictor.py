@@ -186,12 +186,13 @@ class Predictor:
     def from_pretrained(
         cls, directory: str | Path, robot_statistics: str | Path | Statistics | None = None, **kwargs: Any
     ) -> Predictor:
-        from handvla.model.checkpoints import from_pretrained
+        """The model directory's model and statistics (`handvla.model.VLA.from_pretrained`)."""
+        from handvla.model.vla import VLA
 
-        model, statistics = from_pretrained(directory)
+        model = VLA.from_pretrained(directory)
         if isinstance(robot_statistics, (str, Path)):
             robot_statistics = Statistics.load(robot_statistics, kind="robot")
-        return cls(model, statistics, robot_statistics, **kwargs)
+        return cls(model, model.statistics, robot_statistics, **kwargs)
 
     @property
     def state_dims(self) -> dict[str, int]:

@@ -30,6 +30,7 @@ from torch import Tensor
 from transformers import PaliGemmaConfig
 
 from handvla.actions.normalization import Statistics
+from handvla.episodes.atomic import current_umask, temporary_sibling
 from handvla.model.action_expert import (
     PRESETS,
     ActionExpertConfig,
@@ -85,17 +86,25 @@ def load_weights_strict(model: VLA, state_dict: Mapping[str, Tensor], source: st
     model.load_state_dict(state_dict, strict=True)
 
 
-def save_pretrained(model: VLA, directory: str | Path, statistics: Statistics | None = None) -> Path:
-    """Write ``model`` (and its statistics) as a self-contained model directory (atomically)."""
+def write_model_dir(model: VLA, directory: str | Path) -> Path:
+    """Write ``model`` and ``model.statistics`` (when not None) as a self-contained model directory.
+
+    Atomic: everything goes into a hidden sibling directory first, which then replaces ``directory``.
+    That directory is created with mode ``0o777`` less the user's umask (not ``tempfile``'s private
+    ``0o700``), like every file in it, so a model directory is as readable as any other output.
+    `VLA.save_pretrained` is the public entry point.
+    """
     directory = Path(directory)
     directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}."))
+    tmp = temporary_sibling(directory)
+    tmp.mkdir()
     try:
         meta = {"format": FORMAT, "format_version": FORMAT_VERSION, "model": model.config.to_dict()}
         (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=1))
         save_model(model, str(tmp / WEIGHTS_FILE))
-        if statistics is not None:
-            statistics.save(tmp / STATISTICS_FILE)
+        (tmp / WEIGHTS_FILE).chmod(0o666 & ~current_umask())  # safetensors writes 0o600
+        if model.statistics is not None:
+            model.statistics.save(tmp / STATISTICS_FILE)
         if model.processor is not None:
             model.processor.save_pretrained(str(tmp / PROCESSOR_DIR))
         if directory.exists():
@@ -125,8 +134,10 @@ def read_config(directory: str | Path) -> VLAConfig:
         raise CheckpointError(f"{path}: bad model config ({exc})") from None
 
 
-def from_pretrained(directory: str | Path) -> tuple[VLA, Statistics | None]:
-    """Load a model directory: ``(model in eval mode, statistics or None)``."""
+def read_model_dir(directory: str | Path) -> VLA:
+    """Load a model directory: the model in eval mode, with ``model.statistics`` read from
+    ``statistics.json`` (None when the directory has none). `VLA.from_pretrained` is the public
+    entry point."""
     directory = Path(directory)
     config = read_config(directory)
     processor = load_processor(directory / PROCESSOR_DIR) if (directory / PROCESSOR_DIR).is_dir() else None
@@ -136,8 +147,8 @@ def from_pretrained(directory: str | Path) -> tuple[VLA, Statistics | None]:
         raise CheckpointError(f"{directory}: no {WEIGHTS_FILE}")
     load_weights_strict(model, load_file(str(weights)), weights)
     stats_path = directory / STATISTICS_FILE
-    statistics = Statistics.load(stats_path) if stats_path.is_file() else None
-    return model.eval(), statistics
+    model.statistics = Statistics.load(stats_path) if stats_path.is_file() else None
+    return model.eval()
 
 
 def identity_statistics(kind: str = "human") -> Statistics:
@@ -176,7 +187,8 @@ def init_model(name: str, out: str | Path, backbone_dir: str | Path | None = Non
         raise CheckpointError(f"unknown model config {name!r}; shipped: {', '.join(SHIPPED_CONFIGS)}")
     config = VLAConfig(backbone=backbone_config.to_dict(), action_expert=expert)
     model = VLA.from_config(config, processor, seed=seed)
-    return save_pretrained(model, out, identity_statistics())
+    model.statistics = identity_statistics()
+    return model.save_pretrained(out)
 
 
 def _local_backbone(directory: str | Path) -> tuple[PaliGemmaConfig, Any]:
@@ -244,5 +256,5 @@ def import_official(source: str | Path, out: str | Path, backbone_dir: str | Pat
     model = VLA.from_config(config, processor, init_weights=False)
     load_weights_strict(model, state_dict, checkpoints[0])
     stats_path = source / "statistics" / "dataset_statistics.json"
-    statistics = Statistics.load(stats_path) if stats_path.is_file() else None
-    return save_pretrained(model, out, statistics)
+    model.statistics = Statistics.load(stats_path) if stats_path.is_file() else None
+    return model.save_pretrained(out)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -25,6 +26,7 @@ from transformers.initialization import no_init_weights
 
 from handvla.actions.instruction import parse_instruction
 from handvla.actions.layout import CHUNK, UNIFIED_ACTION_DIM, UNIFIED_STATE_DIM
+from handvla.actions.normalization import Statistics
 from handvla.model.action_expert import ActionExpert, ActionExpertConfig
 from handvla.model.backbone import (
     COGNITION_TOKEN_ID,
@@ -89,7 +91,9 @@ def resize_short_side(image: Image.Image, target: int = OFFICIAL_IMAGE_SHORT_SID
 
 
 class VLA(nn.Module):
-    """The whole model. ``processor`` (tokenizer + image processor) is a plain attribute."""
+    """The whole model. ``processor`` (tokenizer + image processor) and ``statistics`` (the
+    normalisation statistics of its training data, which `save_pretrained` writes beside the weights;
+    None for a model that has none yet) are plain attributes, not weights."""
 
     def __init__(self, config: VLAConfig, backbone: VLMBackbone, processor: PaliGemmaProcessor | None = None):
         super().__init__()
@@ -105,6 +109,26 @@ class VLA(nn.Module):
         self.fov_encoder = FovEncoder(hidden)
         self.cognition_token = init_cognition_token(backbone, config.cognition_token_id)
         self.processor = processor
+        self.statistics: Statistics | None = None
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path) -> VLA:
+        """Load a model directory (layout in `handvla.model.checkpoints`) in eval mode, with its
+        statistics as ``model.statistics`` (None when the directory has none).
+
+        Raises `handvla.model.checkpoints.CheckpointError` naming the path when the directory does not
+        hold a model whose weights fit its config.
+        """
+        from handvla.model.checkpoints import read_model_dir  # checkpoints imports this module
+
+        return read_model_dir(directory)
+
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write the model, its processor and ``self.statistics`` as a self-contained model directory
+        (atomically; the modes follow the user's umask); returns ``directory``."""
+        from handvla.model.checkpoints import write_model_dir  # checkpoints imports this module
+
+        return write_model_dir(self, directory)
 
     @classmethod
     def from_config(

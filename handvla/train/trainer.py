@@ -29,14 +29,7 @@ from tqdm import tqdm
 
 from handvla.actions.normalization import Statistics
 from handvla.data.collate import VLACollator
-from handvla.model.checkpoints import (
-    from_pretrained,
-    import_official,
-    init_model,
-    load_weights_strict,
-    read_config,
-    save_pretrained,
-)
+from handvla.model.checkpoints import import_official, init_model, load_weights_strict, read_config
 from handvla.model.vla import VLA, VLAConfig
 from handvla.train import checkpoint as ckpt
 from handvla.train.config import ConfigError, TrainConfig, config_from_dict
@@ -134,12 +127,14 @@ def build_model(config: TrainConfig, init: str | None, work: Path) -> tuple[VLA,
             out = work / "imported"
             if not (out / "config.json").is_file():
                 import_official(path, out, backbone_dir=m.backbone)
-            return from_pretrained(out)
-        read_config(path)  # a clear error when it is not a model directory
-        return from_pretrained(path)
+            path = out
+        else:
+            read_config(path)  # a clear error when it is not a model directory
+        model = VLA.from_pretrained(path)
+        return model, model.statistics
     if m.arch == "tiny":
         with tempfile.TemporaryDirectory() as tmp:
-            model, _ = from_pretrained(init_model("tiny", Path(tmp) / "tiny", seed=m.seed))
+            model = VLA.from_pretrained(init_model("tiny", Path(tmp) / "tiny", seed=m.seed))
         return model, None
     if m.backbone is None:
         raise ConfigError(
@@ -149,7 +144,7 @@ def build_model(config: TrainConfig, init: str | None, work: Path) -> tuple[VLA,
     if not _has_weights(backbone_dir):
         warnings.warn(f"{backbone_dir}: no weights, the backbone starts from random values", stacklevel=2)
         with tempfile.TemporaryDirectory() as tmp:
-            model, _ = from_pretrained(init_model("vitra-3b", Path(tmp) / "m", backbone_dir, seed=m.seed))
+            model = VLA.from_pretrained(init_model("vitra-3b", Path(tmp) / "m", backbone_dir, seed=m.seed))
         return model, None
     from handvla.model.action_expert import ActionExpertConfig
     from handvla.model.backbone import VLMBackbone
@@ -618,7 +613,8 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
                 load_weights_strict(final, msd, "final model")
             else:
                 final = model
-            model_dir = save_pretrained(final, run_dir / MODEL_DIR, statistics)
+            final.statistics = statistics
+            model_dir = final.save_pretrained(run_dir / MODEL_DIR)
         env.barrier()
     finally:
         bar.close()

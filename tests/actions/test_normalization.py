@@ -1,4 +1,5 @@
 import json
+import os
 
 import numpy as np
 import pytest
@@ -37,6 +38,16 @@ def test_json_round_trip_official_layout(tmp_path):
     back = Statistics.load(path, kind="human")
     np.testing.assert_array_equal(back.state_mean, s.state_mean)
     np.testing.assert_array_equal(back.action_std, s.action_std)
+
+
+def test_saved_file_mode_follows_the_umask(tmp_path):
+    old = os.umask(0o027)
+    try:
+        _stats(0).save(tmp_path / "stats.json")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "stats.json").stat().st_mode & 0o777 == 0o640  # not tempfile's private 0o600
+    assert [p.name for p in tmp_path.iterdir()] == ["stats.json"]
 
 
 def test_missing_left_is_filled_like_the_official_loader(tmp_path):

@@ -5,14 +5,8 @@ import pytest
 import torch
 from official_release import write_official_release
 
-from handvla.model.checkpoints import (
-    CheckpointError,
-    from_pretrained,
-    identity_statistics,
-    import_official,
-    init_model,
-    save_pretrained,
-)
+from handvla.model import VLA
+from handvla.model.checkpoints import CheckpointError, import_official, init_model
 
 INSTRUCTION = "Left hand: None. Right hand: Pick up the cup."
 
@@ -25,7 +19,7 @@ def tiny_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def tiny(tiny_dir):
-    return from_pretrained(tiny_dir)[0]
+    return VLA.from_pretrained(tiny_dir)
 
 
 def _inputs(seed=0):
@@ -79,15 +73,17 @@ def test_predict_action_input_errors(tiny, change, message):
 
 def test_save_load_round_trip_is_exact(tiny, tmp_path):
     image, state, state_mask, action_mask, fov = _inputs(2)
-    path = save_pretrained(tiny, tmp_path / "copy", identity_statistics())
+    assert tiny.statistics is not None  # init_model writes identity statistics
+    path = tiny.save_pretrained(tmp_path / "copy")
     assert {p.name for p in path.iterdir()} == {
         "config.json",
         "model.safetensors",
         "statistics.json",
         "processor",
     }
-    loaded, stats = from_pretrained(path)
-    assert stats.kind == "human"
+    loaded = VLA.from_pretrained(path)
+    assert loaded.statistics.kind == "human"
+    np.testing.assert_array_equal(loaded.statistics.state_std, tiny.statistics.state_std)
     assert loaded.backbone.lm_head.weight is loaded.backbone.model.language_model.embed_tokens.weight
     a = tiny.predict_action(image, INSTRUCTION, state, state_mask, action_mask, fov, seed=3)
     b = loaded.predict_action(image, INSTRUCTION, state, state_mask, action_mask, fov, seed=3)
@@ -130,8 +126,8 @@ def test_official_layout_checkpoint_imports_and_matches(tiny, tmp_path):
     with pytest.raises(CheckpointError, match="pass --backbone"):
         import_official(tmp_path / "release", tmp_path / "imported")
     out = import_official(tmp_path / "release", tmp_path / "imported", backbone_dir=backbone)
-    imported, stats = from_pretrained(out)
-    assert stats is not None
+    imported = VLA.from_pretrained(out)
+    assert imported.statistics is not None and imported.statistics.dataset_name == "identity"
     image, state, state_mask, action_mask, fov = _inputs(4)
     noise = torch.randn(2, 16, 192, generator=torch.Generator().manual_seed(0))
     a = tiny.predict_action(
@@ -167,7 +163,7 @@ def test_import_refuses_bad_checkpoints(tiny, tmp_path):
 
 def test_from_pretrained_errors(tmp_path):
     with pytest.raises(CheckpointError, match="not a model directory"):
-        from_pretrained(tmp_path)
+        VLA.from_pretrained(tmp_path)
     with pytest.raises(CheckpointError, match="unknown model config"):
         init_model("huge", tmp_path / "x")
     with pytest.raises(CheckpointError, match="needs --backbone"):
@@ -185,3 +181,20 @@ def test_model_cli(tmp_path):
     assert (tmp_path / "m" / "model.safetensors").is_file()
     result = runner.invoke(app, ["model", "import-official", str(tmp_path), "--out", str(tmp_path / "o")])
     assert result.exit_code == 2 and "not an official release" in result.output
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o027])
+def test_model_directory_modes_follow_the_umask(tiny, tmp_path, umask):
+    """Directories ``0o777 & ~umask`` and files ``0o666 & ~umask``, like any other output (not the
+    private 0o700 / 0o600 of ``tempfile``)."""
+    old = os.umask(umask)
+    try:
+        path = tiny.save_pretrained(tmp_path / "m")
+    finally:
+        os.umask(old)
+    entries = [path, *path.rglob("*")]
+    assert len(entries) > 4 and (path / "statistics.json") in entries
+    for entry in entries:
+        expected = (0o777 if entry.is_dir() else 0o666) & ~umask
+        assert entry.stat().st_mode & 0o777 == expected, entry
+    assert not list(tmp_path.glob(".m.*"))  # no temporary sibling left behind

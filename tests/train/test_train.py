@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from handvla.cli import app
 from handvla.data.demo_videos import make_video_dataset
 from handvla.data.synthetic_robot import write_synthetic_tele_episode
-from handvla.model.checkpoints import from_pretrained
+from handvla.model import VLA
 from handvla.train.config import ConfigError, load_config
 from handvla.train.data import DataSpec, parse_data_arg, read_split
 from handvla.train.optim import BackboneFreezeSchedule, make_optimizer, param_groups
@@ -79,7 +79,7 @@ def test_param_groups_and_freeze_window_keep_the_backbone_still(gen_dir, tmp_pat
     from handvla.model.checkpoints import init_model
     from handvla.train.optim import set_trainable
 
-    model, _ = from_pretrained(init_model("tiny", tmp_path / "m"))
+    model = VLA.from_pretrained(init_model("tiny", tmp_path / "m"))
     set_trainable(model, "freeze_vision_encoder")
     cfg = _tiny()
     groups = {(g["kind"], g["weight_decay"] > 0): g["params"] for g in param_groups(model, cfg.optim)}
@@ -97,7 +97,7 @@ def test_param_groups_and_freeze_window_keep_the_backbone_still(gen_dir, tmp_pat
     run = train(
         _tiny("max_steps=3", "optim.llm_freeze_step=3"), [DataSpec(gen_dir)], tmp_path / "r", progress=False
     )
-    start = from_pretrained(tmp_path / "m")[0].state_dict()
+    start = VLA.from_pretrained(tmp_path / "m").state_dict()
     after = load_file(str(run.run_dir / "checkpoints/step-00000003/model.safetensors"))
     for key, value in after.items():
         if key.startswith("backbone."):
@@ -135,7 +135,8 @@ def test_run_directory_resume_and_same_losses(gen_dir, tmp_path):
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
     assert {"loss", "lr_backbone", "lr_action", "samples_per_s", "data_wait_s"} <= set(rows[0])
-    model, stats = from_pretrained(run / "model")
+    model = VLA.from_pretrained(run / "model")
+    stats = model.statistics
     assert stats is not None and stats.kind == "human" and model.config.repeated_diffusion_steps == 2
     assert not list((run / "checkpoints").glob(".tmp-*"))
 
@@ -161,7 +162,8 @@ def test_validation_loss_on_the_held_out_episodes(tmp_path):
     assert [r["step"] for r in rows if "val_loss" in r] == [2, 4]
     assert all(np.isfinite(r["val_loss"]) and r["val_loss"] > 0 for r in rows if "val_loss" in r)
 
-    model, stats = from_pretrained(tmp_path / "r/model")
+    model = VLA.from_pretrained(tmp_path / "r/model")
+    stats = model.statistics
     sources = discover_sources([DataSpec(tmp_path / "d")], cfg.data)
     split = read_split(tmp_path / "r")
     held = build_validation_set(sources, split, stats, cfg.data, 6, seed=0)
@@ -297,14 +299,15 @@ def test_robot_finetune_from_a_pretrained_model(gen_dir, tmp_path):
     cfg = _tiny("max_steps=3", "optim.llm_freeze_step=0", "model.repeated_diffusion_steps=2")
     run = train(cfg, [DataSpec(robot)], tmp_path / "ft", init=str(pre.model_dir), progress=False)
     assert np.isfinite(run.losses).all()
-    model, stats = from_pretrained(run.model_dir)
+    model = VLA.from_pretrained(run.model_dir)
+    stats = model.statistics
     assert stats.kind == "robot" and model.config.loss_type == "robot" and model.config.embodiment == "xhand"
     assert stats.action_mean.shape == (36,) and not np.allclose(stats.action_std[18:], 1.0)
 
 
 def test_finetune_from_an_official_release_through_the_importer(gen_dir, tmp_path):
     pre = train(_tiny("max_steps=1"), [DataSpec(gen_dir)], tmp_path / "pre", progress=False)
-    released, _ = from_pretrained(pre.model_dir)
+    released = VLA.from_pretrained(pre.model_dir)
     backbone = write_official_release(released, tmp_path / "release")
     result = CliRunner().invoke(
         app,
@@ -316,10 +319,11 @@ def test_finetune_from_an_official_release_through_the_importer(gen_dir, tmp_pat
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     assert (tmp_path / "ft/imported/model.safetensors").is_file()  # the release went through the importer
-    imported = from_pretrained(tmp_path / "ft/imported")[0].state_dict()
+    imported = VLA.from_pretrained(tmp_path / "ft/imported").state_dict()
     assert imported.keys() == released.state_dict().keys()
     for name, value in released.state_dict().items():
         torch.testing.assert_close(imported[name], value, rtol=0, atol=0, msg=name)
-    model, stats = from_pretrained(tmp_path / "ft/model")
+    model = VLA.from_pretrained(tmp_path / "ft/model")
+    stats = model.statistics
     assert stats.kind == "robot" and model.config.loss_type == "robot"
     assert json.loads((tmp_path / "ft/config.json").read_text())["run"]["init"] == str(tmp_path / "release")

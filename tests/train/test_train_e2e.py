@@ -12,7 +12,8 @@ import numpy as np
 import torch
 
 from handvla.data.demo_videos import make_video_dataset
-from handvla.model.checkpoints import from_pretrained, init_model
+from handvla.model import VLA
+from handvla.model.checkpoints import init_model
 from handvla.train.config import load_config
 from handvla.train.data import DataSpec, build_datasets, discover_sources, make_split
 from handvla.train.trainer import train
@@ -52,8 +53,9 @@ def test_tiny_model_overfits_one_episode(tmp_path):
     ratio = losses[:10].mean() / losses[-20:].mean()
     assert ratio >= 5, f"loss fell only {ratio:.2f}x ({losses[:10].mean():.3f} -> {losses[-20:].mean():.3f})"
 
-    trained, statistics = from_pretrained(run.model_dir)
-    untrained, _ = from_pretrained(init_model("tiny", tmp_path / "untrained", seed=0))  # the run's start
+    trained = VLA.from_pretrained(run.model_dir)
+    statistics = trained.statistics
+    untrained = VLA.from_pretrained(init_model("tiny", tmp_path / "untrained", seed=0))  # the run's start
     cfg = load_config("tiny")
     sources = discover_sources([DataSpec(tmp_path / "one")], cfg.data)
     dataset = build_datasets(sources, make_split(sources, 0.0, 0), statistics, cfg.data, seed=0)

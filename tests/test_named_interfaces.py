@@ -1,0 +1,109 @@
+"""Every interface the issues and the README name, imported and called by that name: a rename or a
+lost export fails here first, with the name in the test id."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from handvla.cli import app
+
+# README's command table (plus the subcommands it lists), each one's `--help` must work
+COMMANDS = [
+    ["demo"],
+    ["process"],
+    ["motion"],
+    ["caption"],
+    ["episodes", "validate"],
+    ["episodes", "show"],
+    ["episodes", "index"],
+    ["episodes", "sample"],
+    ["episodes", "export-official"],
+    ["stats", "compute"],
+    ["model", "init"],
+    ["model", "import-official"],
+    ["train"],
+    ["predict"],
+    ["serve"],
+    ["eval", "offline"],
+    ["bench", "grasp"],
+    ["analyze"],
+]
+
+
+def test_model_exports_resolve_lazily():
+    """``from handvla.model import VLA, ActionExpert`` works, and ``import handvla.model`` alone does not
+    load torch (the names resolve on first use)."""
+    code = (
+        "import sys, handvla.model\n"
+        "assert 'torch' not in sys.modules, 'import handvla.model loaded torch'\n"
+        "from handvla.model import VLA, ActionExpert, VLAConfig, ActionExpertConfig\n"
+        "assert VLA.__module__ == 'handvla.model.vla'\n"
+        "assert ActionExpert.__module__ == 'handvla.model.action_expert'\n"
+        "assert {'VLA', 'ActionExpert'} <= set(dir(handvla.model))\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=300)
+    import handvla.model
+
+    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
+        handvla.model.Nope  # noqa: B018
+
+
+@pytest.fixture(scope="module")
+def tiny_dir(tmp_path_factory):
+    """What ``handvla model init --config tiny --out DIR`` writes."""
+    from handvla.model.checkpoints import init_model
+
+    return init_model("tiny", tmp_path_factory.mktemp("named") / "tiny")
+
+
+def test_vla_from_pretrained_and_save_pretrained_round_trip(tiny_dir, tmp_path):
+    from handvla.model import VLA
+
+    model = VLA.from_pretrained(tiny_dir)
+    assert isinstance(model, VLA) and not model.training
+    assert model.statistics is not None and model.statistics.kind == "human"
+    out = model.save_pretrained(tmp_path / "copy")
+    assert out == tmp_path / "copy"
+    again = VLA.from_pretrained(out)
+    assert again.config == model.config
+    for name, value in model.state_dict().items():
+        assert torch.equal(again.state_dict()[name], value), name
+    np.testing.assert_array_equal(again.statistics.action_std, model.statistics.action_std)
+    model.statistics = None  # a model without statistics writes none and loads back without
+    assert VLA.from_pretrained(model.save_pretrained(tmp_path / "bare")).statistics is None
+
+
+def test_action_expert_from_official_state_dict_and_sample():
+    from handvla.model import ActionExpert, ActionExpertConfig
+
+    config = ActionExpertConfig(size="custom", depth=2, hidden_size=64, num_heads=4, token_size=32)
+    source = ActionExpert(config).eval()
+    official = {f"act_model.net.{k}": v for k, v in source.state_dict().items()}
+    expert = ActionExpert.from_official_state_dict(official).eval()
+    assert (expert.config.depth, expert.config.hidden_size, expert.config.token_size) == (2, 64, 32)
+    mask = torch.zeros(2, 16, 192, dtype=torch.bool)
+    mask[:, :, 51:102] = True
+    state, smask = torch.randn(2, 212), torch.ones(2, 212, dtype=torch.bool)
+    noise = torch.randn(2, 16, 192)
+    chunk = expert.sample(torch.randn(2, 32), state, smask, mask, num_steps=2, noise=noise)
+    assert chunk.shape == (2, 16, 192) and torch.count_nonzero(chunk[~mask]) == 0
+
+
+def test_predictor_from_pretrained(tiny_dir):
+    from handvla.inference.predictor import Predictor
+
+    predictor = Predictor.from_pretrained(tiny_dir, num_ddim_steps=2)
+    assert predictor.state_dims == {"human": 122} and predictor.num_ddim_steps == 2
+
+
+@pytest.mark.parametrize("command", COMMANDS, ids=" ".join)
+def test_cli_command_help(command):
+    result = CliRunner().invoke(app, [*command, "--help"])
+    assert result.exit_code == 0, result.output
+    assert "Usage:" in result.output and "--help" in result.output
