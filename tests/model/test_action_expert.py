@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
 import torch
+from rounding import assert_equal_up_to_rounding  # tests/rounding.py (tests/ is on sys.path)
 
 from handvla.model.action_expert import (
     OFFICIAL_PREFIX,
@@ -217,19 +219,34 @@ def _manual_sample(model, cog, state, smask, amask, noise, cfg_scale):
     return x * amask
 
 
+def _sampling_passes(cfg_scale: float, num_steps: int = 10) -> float:
+    """Passes through which rounding compounds in a sampled chunk: per DDIM step one DiT pass per layer
+    (plus embedding and final layer), and CFG ``ε_u + s(ε_c − ε_u)`` scales the error of each branch
+    by up to ``1 + 2|s|``."""
+    depth = ActionExpertConfig(size="DiT-T").depth
+    return num_steps * (depth + 2) * (1 + 2 * abs(cfg_scale))
+
+
 @pytest.mark.parametrize("cfg_scale", [1.0, 0.5, 5.0])
 def test_sample_matches_manual_loop(cfg_scale: float) -> None:
+    """The cached and the naive sampler compute the official loop's formula: in float64 they agree with
+    it to rounding; the float32 sampler agrees with that float64 reference to float32 rounding."""
     model = _expert()
     _, amask, _, cog, state, smask = _inputs(3)
     noise = torch.randn(3, 16, 192, generator=torch.Generator().manual_seed(7))
+    got32 = model.sample(cog, state, smask, amask, cfg_scale=cfg_scale, noise=noise)
+    model64 = copy.deepcopy(model).double()
+    cog, state, noise = cog.double(), state.double(), noise.double()
     with torch.no_grad():
-        ref = _manual_sample(model, cog, state, smask, amask.float(), noise, cfg_scale)
-    got = model.sample(cog, state, smask, amask, cfg_scale=cfg_scale, noise=noise)
-    naive = model.sample(cog, state, smask, amask, cfg_scale=cfg_scale, noise=noise, cache_condition=False)
-    assert got.shape == (3, 16, 192)
-    torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(naive, ref, rtol=1e-4, atol=1e-4)
-    assert torch.count_nonzero(got[~amask]) == 0
+        ref = _manual_sample(model64, cog, state, smask, amask.double(), noise, cfg_scale)
+    got = model64.sample(cog, state, smask, amask, cfg_scale=cfg_scale, noise=noise)
+    naive = model64.sample(cog, state, smask, amask, cfg_scale=cfg_scale, noise=noise, cache_condition=False)
+    assert got.shape == (3, 16, 192) and got.dtype == torch.float64 and got32.dtype == torch.float32
+    passes = _sampling_passes(cfg_scale)
+    assert_equal_up_to_rounding(got, ref, passes)
+    assert_equal_up_to_rounding(naive, ref, passes)
+    assert_equal_up_to_rounding(got32, ref, passes)
+    assert torch.count_nonzero(got[~amask]) == 0 and torch.count_nonzero(got32[~amask]) == 0
 
 
 def test_sample_cfg_changes_result_and_generator() -> None:

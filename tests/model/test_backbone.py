@@ -3,11 +3,13 @@ transformers 4.47 ↔ 5 √H rules (against an independent 4.47-style reference)
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
 import pytest
 import torch
+from rounding import assert_equal_up_to_rounding  # tests/rounding.py (tests/ is on sys.path)
 from torch import Tensor
 
 from handvla.model.backbone import (
@@ -49,6 +51,25 @@ def parts(tmp_path_factory):
         fov_encoder = FovEncoder(backbone.hidden_size)
     cognition = init_cognition_token(backbone)
     return backbone, fov_encoder, cognition, processor
+
+
+@pytest.fixture(scope="module")
+def parts64(parts):
+    """The same parts in float64: comparisons of two evaluation orders (batched vs per sample, padded
+    vs alone) then hold to float64 rounding, which no BLAS blocking or thread count can cross."""
+    backbone, fov_encoder, cognition, processor = parts
+    return (
+        copy.deepcopy(backbone).double(),
+        copy.deepcopy(fov_encoder).double(),
+        cognition.detach().double(),
+        processor,
+    )
+
+
+def _passes(backbone) -> int:
+    """Layer passes through which rounding compounds in the final hidden states (`rounding`)."""
+    config = backbone.config
+    return config.vision_config.num_hidden_layers + config.text_config.num_hidden_layers + 2
 
 
 def _samples(processor, instructions: list[str], seed: int = 0) -> list[dict[str, Tensor]]:
@@ -121,22 +142,23 @@ def _args(batch):
     return batch["pixel_values"], batch["input_ids"], batch["attention_mask"]
 
 
-def test_matches_independent_447_reference(parts):
-    backbone, fov_encoder, cognition, processor = parts
+def test_matches_independent_447_reference(parts64):
+    backbone, fov_encoder, cognition, processor = parts64
     samples = _samples(processor, [LONG, SHORT])
     batch = collate_vlm(samples)
-    fov = torch.tensor([[1.2, 0.9], [0.8, 0.6]])
+    fov = torch.tensor([[1.2, 0.9], [0.8, 0.6]], dtype=torch.float64)
     with torch.no_grad():
         feature = encode_cognition(backbone, fov_encoder, cognition, *_args(batch), fov)
+        assert feature.dtype == torch.float64
         for i, sample in enumerate(samples):
             reference = _reference_447(backbone, fov_encoder, cognition, sample, fov[i])[-1]
-            torch.testing.assert_close(feature[i], reference, atol=1e-5, rtol=1e-5)
+            assert_equal_up_to_rounding(feature[i], reference, _passes(backbone))
 
 
-def test_padding_invariance(parts):
-    backbone, fov_encoder, cognition, processor = parts
+def test_padding_invariance(parts64):
+    backbone, fov_encoder, cognition, processor = parts64
     samples = _samples(processor, [SHORT, LONG])
-    fov = torch.tensor([[0.8, 0.6], [1.1, 0.7]])
+    fov = torch.tensor([[0.8, 0.6], [1.1, 0.7]], dtype=torch.float64)
     with torch.no_grad():
         alone = encode_cognition(backbone, fov_encoder, cognition, *_args(collate_vlm(samples[:1])), fov[:1])
         pixels, ids, _ = _args(collate_vlm(samples[:1]))
@@ -145,7 +167,7 @@ def test_padding_invariance(parts):
         batch = collate_vlm(samples)
         assert not batch["attention_mask"][0].all()  # SHORT is right-padded here
         padded = encode_cognition(backbone, fov_encoder, cognition, *_args(batch), fov)
-    torch.testing.assert_close(padded[0], alone[0], atol=1e-5, rtol=0)
+    assert_equal_up_to_rounding(padded[0], alone[0], _passes(backbone))
 
 
 def test_layer0_inputs_follow_v5_scaling(parts):
@@ -192,23 +214,23 @@ def test_fov_changes_feature(parts):
     assert (a - b).abs().max() > 1e-4
 
 
-def test_attention_is_bidirectional(parts):
+def test_attention_is_bidirectional(parts64):
     """The first image token's output depends on a later text token only under bidirectional attention."""
-    backbone, fov_encoder, cognition, processor = parts
+    backbone, fov_encoder, cognition, processor = parts64
     a, b = _samples(processor, ["Left hand: Push the box.", "Left hand: Pull the box."])
     assert a["input_ids"].shape == b["input_ids"].shape and not torch.equal(a["input_ids"], b["input_ids"])
     b["pixel_values"] = a["pixel_values"]
-    fov = torch.tensor([1.0, 0.7])
+    fov = torch.tensor([1.0, 0.7], dtype=torch.float64)
     with torch.no_grad():
         out = backbone.forward_features(*_args(collate_vlm([a, b])), fov_encoder(fov.expand(2, 2)), cognition)
         assert (out.hidden_states[0, 0] - out.hidden_states[1, 0]).abs().max() > 1e-4
         # the same probe cannot see the change under a causal mask, so it discriminates the two
         causal_a = _reference_447(backbone, fov_encoder, cognition, a, fov, causal=True)
         causal_b = _reference_447(backbone, fov_encoder, cognition, b, fov, causal=True)
-        torch.testing.assert_close(causal_a[0], causal_b[0], atol=1e-6, rtol=0)
+        assert_equal_up_to_rounding(causal_a[0], causal_b[0], _passes(backbone))
         bidirectional = _reference_447(backbone, fov_encoder, cognition, a, fov)
-        torch.testing.assert_close(
-            out.hidden_states[0, : bidirectional.shape[0]], bidirectional, atol=1e-5, rtol=1e-5
+        assert_equal_up_to_rounding(
+            out.hidden_states[0, : bidirectional.shape[0]], bidirectional, _passes(backbone)
         )
 
 

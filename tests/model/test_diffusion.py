@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from rounding import assert_equal_up_to_rounding  # tests/rounding.py (tests/ is on sys.path)
 
 from handvla.actions.layout import loss_components
 from handvla.model.action_expert import ActionExpert, ActionExpertConfig
@@ -76,8 +77,12 @@ def _reference_ddim(noise: torch.Tensor) -> torch.Tensor:
 def test_ddim_loop_matches_formulas() -> None:
     noise = torch.randn(3, 16, 192, generator=torch.Generator().manual_seed(0))
     steps = ddim_steps(10)
-    got = ddim_sample_loop(lambda i, x: _eps_fn(steps[i].t, x), noise, steps)
-    torch.testing.assert_close(got.double(), _reference_ddim(noise), rtol=1e-5, atol=1e-5)
+    reference = _reference_ddim(noise)
+    got = ddim_sample_loop(lambda i, x: _eps_fn(steps[i].t, x), noise.double(), steps)
+    assert_equal_up_to_rounding(got, reference, len(steps))  # float64: the same formula
+    got32 = ddim_sample_loop(lambda i, x: _eps_fn(steps[i].t, x), noise, steps)
+    assert got32.dtype == torch.float32
+    assert_equal_up_to_rounding(got32, reference, len(steps))  # float32 rounding of it
     step = DDIMStep(t=0, alpha_bar=0.9, alpha_bar_prev=1.0)
     x, eps = torch.randn(4), torch.randn(4)
     torch.testing.assert_close(step(x, eps), (x - math.sqrt(0.1) * eps) / math.sqrt(0.9))
@@ -92,9 +97,12 @@ def test_ddim_matches_diffusers() -> None:
         set_alpha_to_one=True,
         prediction_type="epsilon",
     )
-    np.testing.assert_allclose(
-        sched.alphas_cumprod.double().numpy(), NoiseSchedule.cosine().alphas_cumprod, rtol=2e-6, atol=1e-9
-    )
+    # diffusers works in float32: each factor 1 - β_t is off by at most eps (relative eps / α_t) and
+    # each running product rounds once more, so ᾱ_t is within Σ_{s<=t} eps (1 + 1/α_s) relatively
+    alphas = 1.0 - cosine_betas()
+    bound = np.cumsum(1.0 + 1.0 / alphas) * float(torch.finfo(torch.float32).eps)
+    relative = np.abs(sched.alphas_cumprod.double().numpy() / NoiseSchedule.cosine().alphas_cumprod - 1.0)
+    assert np.all(relative <= bound), (relative / bound).max()
     sched.set_timesteps(10)
     assert sched.timesteps.tolist() == [s.t for s in ddim_steps(10)]
     noise = torch.randn(2, 16, 192, generator=torch.Generator().manual_seed(1))
