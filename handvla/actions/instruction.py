@@ -51,6 +51,12 @@ def parse_instruction(instruction: str) -> tuple[str, str]:
     return match["left"].strip(), match["right"].strip()
 
 
+def is_idle(caption: str) -> bool:
+    """Whether a hand's caption is the idle one, ``"None."`` (any case, the period optional): the
+    instruction gives that hand no task."""
+    return finish_caption(caption).lower() == IDLE.lower()
+
+
 def _rephrasings(text_rephrase: Sequence[Rephrasing], index: int) -> Sequence[str]:
     return text_rephrase[index][0] if index < len(text_rephrase) else ()
 

@@ -50,19 +50,23 @@ def predict(
     video: Annotated[bool, typer.Option(help="Write trajectories.mp4.")] = True,
 ) -> None:
     """Predict K chunks, integrate them into 17 camera-frame poses per hand, write NPZ, JSON, PNG, MP4."""
-    from handvla.inference.predictor import Predictor
-    from handvla.inference.single_image import predict_single_image
+    from handvla.inference.predictor import Predictor, check_samples
+    from handvla.inference.single_image import predict_single_image, prepare_single_image
 
     if hands not in ("auto", "left", "right", "both"):
         typer.echo(f"error: --hands must be auto, left, right or both, got {hands!r}", err=True)
         raise typer.Exit(EXIT_ERROR)
     with clean_errors():
+        # every input is checked before the model loads (seconds for a 3B model)
+        check_samples(samples)
+        inputs = prepare_single_image(
+            image, instruction, state_path=state, state_from_estimate=state_from_image, fov_deg=fov_deg,
+            hands=hands, mano_path=mano,
+        )  # fmt: skip
         predictor = Predictor.from_pretrained(model, num_ddim_steps=ddim_steps, cfg_scale=cfg_scale)
         result = predict_single_image(
-            predictor, image, instruction, out, state_path=state, state_from_estimate=state_from_image,
-            fov_deg=fov_deg, samples=samples, seed=seed, hands=hands, mano_path=mano, fps=fps,
-            video=video,
-        )  # fmt: skip
+            predictor, inputs, out, samples=samples, seed=seed, fps=fps, video=video
+        )
     pred = result.prediction
     typer.echo(
         f"{pred.actions.shape[0]} samples x {pred.actions.shape[1] + 1} poses for "

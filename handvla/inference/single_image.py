@@ -19,11 +19,12 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from PIL import Image
 
+from handvla.actions.instruction import IDLE, is_idle, parse_instruction
 from handvla.actions.layout import SIDES
 from handvla.geometry import intrinsics_from_fov, matrix_to_euler_xyz
 from handvla.inference.predictor import HumanPrediction, InputError, Predictor, check_instruction
@@ -36,6 +37,9 @@ from handvla.inference.state_file import (
     read_state_file,
     resize_short_side,
 )
+
+if TYPE_CHECKING:
+    from handvla.viz.trajectories import KeypointModel
 
 MANO_ENV = "HANDVLA_MANO"
 RENDER_SHORT_SIDE = 448
@@ -87,41 +91,66 @@ def _to_json(prediction: HumanPrediction, meta: dict[str, Any]) -> dict[str, Any
     return {**meta, "poses": hands}
 
 
-def predict_single_image(
-    predictor: Predictor,
+def check_instruction_hands(instruction: str, state: HandStateFile, source: str) -> None:
+    """Refuse an instruction that gives a task to a hand that ``state`` does not hold: that hand could
+    not be predicted, and predicting only the other one would silently answer another question.
+    ``source`` names where the state came from (the state file, or the estimate)."""
+    for side, caption, present in zip(SIDES, parse_instruction(instruction), state.hand_mask, strict=True):
+        if not present and not is_idle(caption):
+            raise InputError(
+                f"the instruction gives the {side} hand a task ({caption!r}), but {source} holds no {side} "
+                f"hand: give a state with that hand, or '{IDLE}' as its caption"
+            )
+
+
+@dataclass(frozen=True)
+class SingleImageInputs:
+    """Everything a single-image prediction needs besides the model, checked: the EXIF-transposed
+    ``image``, the ``instruction``, the hand ``state``, ``fov`` ``(2,)`` radians and where it came from,
+    the ``hand_mask`` ``(2,)`` of the hands to predict, and the keypoint model of the pictures."""
+
+    image_path: Path
+    image: Image.Image
+    instruction: str
+    state: HandStateFile
+    fov: np.ndarray
+    fov_source: str
+    hand_mask: np.ndarray
+    keypoint_model: KeypointModel
+
+
+def prepare_single_image(
     image_path: str | Path,
     instruction: str,
-    out_dir: str | Path,
     state_path: str | Path | None = None,
     state_from_estimate: bool = False,
     fov_deg: float | None = None,
-    samples: int = 4,
-    seed: int | None = 0,
     hands: Hands = "auto",
     mano_path: str | Path | None = None,
-    fps: float = 8.0,
-    video: bool = True,
-) -> SingleImageResult:
-    """Run the whole single-image pipeline and write ``prediction.npz``, ``prediction.json``,
-    ``trajectories.png`` and (``video``) ``trajectories.mp4`` into ``out_dir`` (with hand meshes when
-    ``mano_path`` or ``$HANDVLA_MANO`` names a MANO file)."""
-    from handvla.video.writer import write_video
-    from handvla.viz.trajectories import KeypointModel, render_samples
+) -> SingleImageInputs:
+    """Read and check every input of `predict_single_image` (the instruction, the image, the hand state,
+    the FoV, the hands to predict, the MANO file), so that a bad input fails before a model is loaded;
+    `InputError` (or the readers' `StateFileError` / `ImageFileError`) otherwise."""
+    from handvla.viz.trajectories import KeypointModel
 
     check_instruction(instruction)
+    image_path = Path(image_path)
     image, raw_size = load_image(image_path)
     if state_path is not None and state_from_estimate:
         raise InputError("give either a state file or --state-from-image, not both")
     if state_from_estimate:
         state = state_from_image(image, fov_deg)
+        source = "the state estimated from the image"
     else:
         if state_path is None:  # the official script looks next to the image
-            state_path = Path(image_path).with_suffix(".npy")
+            state_path = image_path.with_suffix(".npy")
             if not state_path.is_file():
                 raise InputError(
                     f"no hand state: pass --state FILE (or --state-from-image); {state_path} does not exist"
                 )
         state = read_state_file(state_path)
+        source = f"the state file {state_path}"
+    check_instruction_hands(instruction, state, source)
     if fov_deg is not None:
         fov_x_deg, fov_source = float(fov_deg), "option"
     elif state.fov_x_deg is not None:
@@ -134,13 +163,32 @@ def predict_single_image(
     except ValueError as err:
         raise InputError(str(err)) from None
     mask = hand_mask_for(state, hands)
-    model_image = resize_short_side(image)
-    prediction = predictor.predict_human(
-        model_image, instruction, state.state.astype(np.float32), mask, mask, fov, samples=samples, seed=seed
-    )
+    keypoint_model = KeypointModel(mano_path or os.environ.get(MANO_ENV) or None)
+    return SingleImageInputs(image_path, image, instruction, state, fov, fov_source, mask, keypoint_model)
 
-    mano_path = mano_path or os.environ.get(MANO_ENV) or None
-    kp_model = KeypointModel(mano_path)
+
+def predict_single_image(
+    predictor: Predictor,
+    inputs: SingleImageInputs,
+    out_dir: str | Path,
+    samples: int = 4,
+    seed: int | None = 0,
+    fps: float = 8.0,
+    video: bool = True,
+) -> SingleImageResult:
+    """Run the single-image pipeline on checked ``inputs`` (`prepare_single_image`) and write
+    ``prediction.npz``, ``prediction.json``, ``trajectories.png`` and (``video``) ``trajectories.mp4``
+    into ``out_dir`` (with hand meshes when the inputs' keypoint model has a MANO file)."""
+    from handvla.video.writer import write_video
+    from handvla.viz.trajectories import render_samples
+
+    image, state, fov, mask = inputs.image, inputs.state, inputs.fov, inputs.hand_mask
+    kp_model = inputs.keypoint_model
+    prediction = predictor.predict_human(
+        resize_short_side(image), inputs.instruction, state.state.astype(np.float32), mask, mask, fov,
+        samples=samples, seed=seed,
+    )  # fmt: skip
+
     betas = {side: state.state[i * 61 + 51 : i * 61 + 61] for i, side in enumerate(SIDES)}
     keypoints = {
         side: kp_model.keypoints(traj, side, betas[side]) for side, traj in prediction.trajectories.items()
@@ -177,14 +225,14 @@ def predict_single_image(
         arrays[f"{side}_keypoints"] = keypoints[side]
     np.savez_compressed(files["npz"], **arrays)
     meta = {
-        "image": str(image_path),
-        "instruction": instruction,
+        "image": str(inputs.image_path),
+        "instruction": inputs.instruction,
         "samples": int(prediction.actions.shape[0]),
         "steps": int(prediction.actions.shape[1]),
         "poses_per_hand": int(prediction.actions.shape[1] + 1),
         "frame": "observation camera (x right, y down, z forward), metres / radians",
         "fov_rad": fov.tolist(),
-        "fov_source": fov_source,
+        "fov_source": inputs.fov_source,
         "active_hands": [side for side, m in zip(SIDES, prediction.hand_mask, strict=True) if m],
         "keypoints": kp_model.source,
         "meshes": vertices is not None,
@@ -197,5 +245,5 @@ def predict_single_image(
     if video:
         files["mp4"] = write_video(out_dir / "trajectories.mp4", frames, fps=fps)
     return SingleImageResult(
-        prediction, fov, fov_source, keypoints, kp_model.source, vertices is not None, files
+        prediction, fov, inputs.fov_source, keypoints, kp_model.source, vertices is not None, files
     )

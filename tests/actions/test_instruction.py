@@ -5,6 +5,7 @@ from handvla.actions.instruction import (
     IDLE,
     captions_at,
     finish_caption,
+    is_idle,
     main_hand_caption,
     make_instruction,
     parse_instruction,
@@ -26,6 +27,11 @@ def test_finish_and_form():
     assert parse_instruction(text) == ("None.", "Pick up the cup.")
     with pytest.raises(ValueError, match="Left hand"):
         parse_instruction("Left: None. Right: cup")
+
+
+def test_idle_caption():
+    assert is_idle(IDLE) and is_idle(" none ") and is_idle("NONE.")
+    assert not is_idle("Pick up the cup.") and not is_idle("None of the cups.")
 
 
 def test_main_caption_draws_from_first_caption_and_its_rephrasings():

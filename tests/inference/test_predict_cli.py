@@ -211,3 +211,49 @@ def test_mano_meshes_in_the_pictures(tiny_model_dir, image_path, tmp_path, monke
     r = _run(tiny_model_dir, image_path, tmp_path / "env", *common, "--no-video")
     assert r.exit_code == 0, r.output
     assert np.array_equal(np.asarray(Image.open(tmp_path / "env" / "trajectories.png")), mesh)
+
+
+def test_a_task_for_a_hand_without_state_is_refused(tiny_model_dir, image_path, tmp_path):
+    """The state holds the left hand only, the instruction gives the right hand a task: refused (it
+    would otherwise predict the left hand for a right-hand task), naming the hand and the state file."""
+    state = tmp_path / "left_only.npy"
+    hand = {0: {"beta": np.zeros(10), "hand_pose": np.tile(np.eye(3), (15, 1, 1)), "global_orient": np.eye(3),
+                "transl": np.array([0.0, 0.0, 0.5])}}  # fmt: skip
+    state.write_bytes(encode_episode_dict({"left": hand, "right": {}}))
+    r = _run(tiny_model_dir, image_path, tmp_path / "o", "--instruction", INSTR, "--state", str(state))
+    assert r.exit_code == 2, r.output
+    assert "right hand a task" in r.output and "holds no right hand" in r.output
+    assert f"the state file {state}" in r.output
+    assert not (tmp_path / "o").exists()
+    both = "Left hand: Wave. Right hand: Pick up the cup."
+    r = _run(tiny_model_dir, image_path, tmp_path / "o", "--instruction", both, "--state", str(state))
+    assert r.exit_code == 2 and "right hand a task" in r.output
+    idle = "Left hand: Wave. Right hand: none"  # the idle caption, however written, is no task
+    r = _run(tiny_model_dir, image_path, tmp_path / "o", "--instruction", idle, "--state", str(state),
+             "--samples", "1", "--no-video")  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "o" / "prediction.json").read_text())["active_hands"] == ["left"]
+
+
+def test_inputs_are_checked_before_the_model_loads(image_path, tmp_path, monkeypatch):
+    from handvla.inference.predictor import Predictor
+
+    def no_model(*args, **kwargs):
+        raise AssertionError("the model was loaded before the inputs were checked")
+
+    monkeypatch.setattr(Predictor, "from_pretrained", no_model)
+    state = _state_file(tmp_path / "state.npy")
+    bad_image = tmp_path / "bad.jpg"
+    bad_image.write_bytes(b"not an image")
+    cases = [
+        ((image_path, "--instruction", INSTR), "no hand state"),
+        ((bad_image, "--instruction", INSTR, "--state", str(state)), "not a readable image"),
+        ((image_path, "--instruction", "grab it", "--state", str(state)), "Left hand"),
+        ((image_path, "--instruction", INSTR, "--state", str(tmp_path / "none.npy")), "cannot read"),
+        ((image_path, "--instruction", INSTR, "--state", str(state), "--samples", "0"), "samples"),
+        ((image_path, "--instruction", INSTR, "--state", str(state), "--mano", str(bad_image)), "bad.jpg"),
+    ]
+    for (image, *extra), message in cases:
+        r = _run(tmp_path / "no-model-here", image, tmp_path / "o", *extra)
+        assert r.exit_code == 2 and message in r.output, (extra, r.output)
+        assert "loaded before" not in r.output

@@ -196,13 +196,20 @@ def test_report_pages(tmp_path):
     assert "v/index.html" in (tmp_path / "ds" / "report" / "index.html").read_text()
 
 
+BROWSER_ENV = "HANDVLA_BROWSER"  # a Chromium-compatible browser for the report test
+
+
 def test_report_renders_in_a_headless_browser(tmp_path):
+    import os
     import shutil
     import subprocess
 
-    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    browser = os.environ.get(BROWSER_ENV) or shutil.which("chromium") or shutil.which("chromium-browser")
     if browser is None:
-        pytest.skip("chromium is not installed (CI installs it with apt)")
+        pytest.skip(
+            "no headless browser: install Chromium (Debian/Ubuntu: `sudo apt-get install chromium`, as "
+            f".ci/run does) or set {BROWSER_ENV}=/path/to/chromium (or google-chrome)"
+        )
     video = _video(tmp_path / "v.mp4")
     _seed_motion(tmp_path / "ds", video)
     process([video], tmp_path / "ds", ProcessSettings(), name="rep", progress=False)
