@@ -20,13 +20,13 @@ and axis in ``x, y, z``.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from handvla.actions.layout import HAND_DIM, UNIFIED_ACTION_DIM, UNIFIED_STATE_DIM
+from handvla.json_io import JSONFileError, parse_json
 
 MANO_FINGER_JOINTS = (
     "index1", "index2", "index3", "middle1", "middle2", "middle3", "pinky1", "pinky2", "pinky3",
@@ -192,14 +192,16 @@ def load_embodiment(name_or_path: str | Path) -> Embodiment:
     path = Path(name_or_path)
     if not path.is_file():
         raise EmbodimentError(f"{path}: no such embodiment file (built-in: {', '.join(BUILTIN)})")
-    text = path.read_text()
+    data = path.read_bytes()
     try:
         if path.suffix.lower() in (".yaml", ".yml"):
             import yaml
 
-            raw = yaml.safe_load(text)
+            raw = yaml.safe_load(data)
         else:
-            raw = json.loads(text)
+            raw = parse_json(data, path)
+    except JSONFileError as exc:
+        raise EmbodimentError(str(exc)) from None
     except Exception as exc:
-        raise EmbodimentError(f"{path}: cannot parse: {exc}") from None
+        raise EmbodimentError(f"{path}: cannot parse: {' '.join(str(exc).split())}") from None
     return _parse(raw, str(path))

@@ -25,6 +25,7 @@ import numpy as np
 
 from handvla.actions.layout import HAND_DIM, HUMAN_STATE_HAND_DIM, SIDES, XHAND_HAND_DIM
 from handvla.episodes.atomic import atomic_write_text
+from handvla.json_io import JSONFileError, read_json
 
 EPS = 1e-7
 MISSING_LEFT_FILL = 1e-4
@@ -165,11 +166,11 @@ class Statistics:
         """Read a statistics JSON; with ``kind``, refuse statistics of another kind of data."""
         path = Path(path)
         try:
-            raw = json.loads(path.read_text())
+            raw = read_json(path)
         except FileNotFoundError:
             raise StatisticsError(f"{path}: no such statistics file") from None
-        except json.JSONDecodeError as exc:
-            raise StatisticsError(f"{path}: not valid JSON ({exc})") from None
+        except JSONFileError as exc:
+            raise StatisticsError(str(exc)) from None
         stats = cls.from_json(raw, str(path))
         if kind is not None:
             try:

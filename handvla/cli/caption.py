@@ -32,7 +32,8 @@ def caption(
     max_retries: Annotated[int, typer.Option(min=0, help="Retries per request (429 / 5xx / network).")] = 5,
 ) -> None:
     """Caption every episode whose caption_status is "pending", then rebuild the frame index; episodes
-    whose requests fail stay pending (rerun: cached replies are not requested again)."""
+    whose requests fail stay pending (rerun: cached replies are not requested again), episodes whose
+    main hand the VLM judges N/A are dropped (caption_status "na": kept, never a training sample)."""
     from handvla.labeling.caption.dataset import CACHE_DIR, caption_dataset
     from handvla.labeling.caption.settings import resolve_vlm_settings
 
@@ -57,7 +58,7 @@ def caption(
     for eid, why in report.failed.items():
         typer.echo(f"FAILED {eid}: {why}")
     typer.echo(
-        f"{len(report.captioned)} captioned, {len(report.no_caption)} without a meaningful action (none), "
+        f"{len(report.captioned)} captioned, {len(report.dropped)} N/A (dropped: no meaningful action), "
         f"{len(report.failed)} failed (still pending), {report.skipped} already done; "
         f"{client.stats.requests} requests, {client.stats.cache_hits} cached"
     )

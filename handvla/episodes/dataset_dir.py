@@ -8,6 +8,7 @@
       episodic_annotations/     {name}_{video_name}_ep_{NNNNNN}.npy, one VITRA-1M episode each
       episode_frame_index.npz   see handvla.episodes.frame_index
       manifest.jsonl            one JSON record per line, appended by `handvla process`
+      .handvla.lock             held (``flock``) by the command writing the directory, see `lock_dataset`
 
 The dataset ``name`` is the prefix of every episode file name (the official loader picks its video
 naming rule from that prefix), so it must not contain ``_``. The video of an episode is
@@ -17,9 +18,13 @@ directory unless absolute.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import re
+import socket
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -28,12 +33,14 @@ from typing import Any
 from handvla import __version__
 from handvla.episodes.atomic import atomic_write_text
 from handvla.episodes.npy_io import read_episode, write_episode
-from handvla.episodes.records import Episode
+from handvla.episodes.records import Episode, video_name_problem
+from handvla.json_io import JSONFileError, JSONSyntaxError, parse_json
 
 DATASET_JSON = "dataset.json"
 EPISODES_DIR = "episodic_annotations"
 FRAME_INDEX_FILE = "episode_frame_index.npz"
 MANIFEST_FILE = "manifest.jsonl"
+LOCK_FILE = ".handvla.lock"
 DATASET_FORMAT = "handvla-dataset"
 FORMAT_VERSION = 1
 
@@ -43,6 +50,39 @@ _EPISODE_NUMBER_DIGITS = 6
 
 class DatasetError(ValueError):
     """A dataset directory (or its ``dataset.json``) is missing or malformed; names the path."""
+
+
+class DatasetBusyError(DatasetError):
+    """Another command holds the dataset directory's lock; names the directory and the holder."""
+
+
+@contextlib.contextmanager
+def lock_dataset(root: str | Path, command: str) -> Iterator[None]:
+    """Hold the exclusive lock of the dataset directory ``root`` (created when missing) for the block.
+
+    Two commands writing one directory at once (two ``process`` runs, or ``process`` and ``caption``)
+    would both redo the same videos and append duplicate manifest records, so the second one fails
+    at once with `DatasetBusyError` naming the directory and the holder (``command``, pid and host,
+    written into the lock file). The lock is an ``flock`` on ``root/.handvla.lock``: the kernel drops
+    it when its holder exits, however it exits, so a crash never leaves the directory locked.
+    """
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / LOCK_FILE
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 512, 0).decode("utf-8", "replace").strip() or "another process"
+            raise DatasetBusyError(
+                f"{root}: in use by {holder}; wait until it finishes (lock file {path})"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"`handvla {command}` (pid {os.getpid()} on {socket.gethostname()})".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def validate_dataset_name(name: str) -> str:
@@ -58,8 +98,9 @@ def validate_dataset_name(name: str) -> str:
 def episode_id(dataset_name: str, video_name: str, number: int) -> str:
     """``{name}_{video_name}_ep_{NNNNNN}``, the file stem of an episode (``number`` >= 0)."""
     validate_dataset_name(dataset_name)
-    if not video_name or any(c in video_name for c in "/\\") or any(ord(c) < 32 for c in video_name):
-        raise DatasetError(f"invalid video name {video_name!r} for a file name")
+    problem = video_name_problem(video_name)
+    if problem is not None:
+        raise DatasetError(f"invalid video name for a file name: {problem}")
     if number < 0:
         raise DatasetError(f"episode number must be >= 0, got {number}")
     return f"{dataset_name}_{video_name}_ep_{number:0{_EPISODE_NUMBER_DIGITS}d}"
@@ -110,6 +151,8 @@ class DatasetInfo:
         validate_dataset_name(self.name)
         if isinstance(self.videos, dict):
             self.videos = VideoSource(**self.videos)
+        if not isinstance(self.videos, VideoSource):
+            raise DatasetError(f"videos must be a VideoSource, got {type(self.videos).__name__}")
         if self.format != DATASET_FORMAT:
             raise DatasetError(f"format is {self.format!r}, not {DATASET_FORMAT!r}")
         if not isinstance(self.format_version, int) or self.format_version > FORMAT_VERSION:
@@ -132,21 +175,73 @@ class DatasetInfo:
         return json.dumps(data, indent=2, sort_keys=False) + "\n"
 
     @classmethod
-    def from_json(cls, text: str, source: str | Path = DATASET_JSON) -> DatasetInfo:
-        """Parse ``dataset.json`` text; errors name ``source``."""
+    def from_json(cls, text: bytes | str, source: str | Path = DATASET_JSON) -> DatasetInfo:
+        """Parse ``dataset.json`` (bytes or text) against its schema (`check_dataset_json`); errors name
+        ``source`` and the field."""
         try:
-            data = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise DatasetError(f"{source}: not valid JSON ({err})") from None
-        if not isinstance(data, dict):
-            raise DatasetError(f"{source}: expected a JSON object")
-        known = {"format", "format_version", "name", "videos", "provenance"}
-        if "name" not in data:
-            raise DatasetError(f"{source}: missing 'name'")
+            data = parse_json(text, source)
+        except JSONFileError as err:
+            raise DatasetError(str(err)) from None
+        check_dataset_json(data, source)
         try:
-            return cls(**{k: v for k, v in data.items() if k in known})
-        except (DatasetError, TypeError) as err:
+            return cls(**data)
+        except DatasetError as err:
             raise DatasetError(f"{source}: {err}") from None
+
+
+# The schema of dataset.json: field -> (JSON type, required). Unknown fields are refused (a misspelt
+# "video" would otherwise silently fall back to the default); a new field means a new format_version.
+_DATASET_FIELDS: dict[str, tuple[type, bool]] = {
+    "format": (str, False),
+    "format_version": (int, False),
+    "name": (str, True),
+    "videos": (dict, False),
+    "provenance": (dict, False),
+}
+_VIDEOS_FIELDS: dict[str, tuple[type, bool]] = {"directory": (str, False), "pattern": (str, False)}
+_JSON_TYPE_NAMES = {
+    str: "a string",
+    int: "an integer",
+    dict: "an object",
+    list: "an array",
+    float: "a number",
+}
+
+
+def _json_type_name(value: Any) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "a boolean"
+    return _JSON_TYPE_NAMES.get(type(value), type(value).__name__)
+
+
+def _check_fields(data: dict, fields: dict[str, tuple[type, bool]], where: str, source: str | Path) -> None:
+    prefix = f"{where}." if where else ""
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise DatasetError(f"{source}: unknown field '{prefix}{unknown[0]}' (known: {', '.join(fields)})")
+    for key, (kind, required) in fields.items():
+        if key not in data:
+            if required:
+                raise DatasetError(f"{source}: missing field '{prefix}{key}'")
+            continue
+        value = data[key]
+        if not isinstance(value, kind) or isinstance(value, bool):
+            expected, got = _JSON_TYPE_NAMES[kind], _json_type_name(value)
+            raise DatasetError(f"{source}: field '{prefix}{key}' must be {expected}, got {got}")
+
+
+def check_dataset_json(data: Any, source: str | Path = DATASET_JSON) -> None:
+    """Check the parsed ``dataset.json`` ``data`` against its schema: an object with a string
+    ``name``, optional string ``format``, integer ``format_version``, object ``provenance`` and object
+    ``videos`` (optional strings ``directory`` and ``pattern``), nothing else. Raises `DatasetError`
+    naming ``source`` and the field; the values themselves are checked by `DatasetInfo`."""
+    if not isinstance(data, dict):
+        raise DatasetError(f"{source}: the file must be a JSON object, got {_json_type_name(data)}")
+    _check_fields(data, _DATASET_FIELDS, "", source)
+    if "videos" in data:
+        _check_fields(data["videos"], _VIDEOS_FIELDS, "videos", source)
 
 
 def make_provenance(settings: dict[str, Any] | None = None, **more: Any) -> dict[str, Any]:
@@ -195,7 +290,7 @@ class DatasetDir:
         root = Path(root)
         path = root / DATASET_JSON
         try:
-            text = path.read_text(encoding="utf-8")
+            text = path.read_bytes()
         except FileNotFoundError:
             raise DatasetError(f"{root}: no {DATASET_JSON} (not a dataset directory)") from None
         except OSError as err:
@@ -277,19 +372,22 @@ def append_manifest(path: str | Path, record: dict[str, Any]) -> None:
 
 
 def read_manifest(path: str | Path) -> list[dict[str, Any]]:
-    """The records of the manifest at ``path`` (empty when there is none). Lines that are not valid
-    JSON (torn by a crash mid-append) are skipped."""
+    """The records of the manifest at ``path`` (empty when there is none). Lines that are not UTF-8
+    JSON (torn by a crash mid-append) are skipped; a line that is JSON but not an object, or too deep
+    or long to read, raises `DatasetError` naming ``path:line``."""
     path = Path(path)
     if not path.exists():
         return []
     records = []
-    for i, line in enumerate(path.read_text(encoding="utf-8").splitlines()):
+    for i, line in enumerate(path.read_bytes().split(b"\n")):
         if not line.strip():
             continue
         try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
+            record = parse_json(line, f"{path}:{i + 1}")
+        except JSONSyntaxError:
             continue
+        except JSONFileError as err:
+            raise DatasetError(str(err)) from None
         if not isinstance(record, dict):
             raise DatasetError(f"{path}:{i + 1}: expected a JSON object")
         records.append(record)

@@ -8,7 +8,8 @@ Arrays, loadable with ``np.load(path, allow_pickle=False)``:
 
 Sample rule (ours; the official one is not released): frame ``f`` of an episode is a sample when
 its main hand (``anno_type``) is kept at ``f`` and at ``f + 1`` (``f + 1 < T``: at least one valid
-action) and the episode is captioned (``caption_status`` is not ``"pending"``).
+action) and the episode is captioned and not dropped as N/A (`Episode.is_trainable`: ``caption_status``
+is neither ``"pending"`` nor ``"na"``).
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ class FrameIndex:
 
 def sample_frames(episode: Episode) -> np.ndarray:
     """The sample frames ``(n,)`` int64 of ``episode`` under the sample rule."""
-    if not episode.is_captioned:
+    if not episode.is_trainable:
         return np.zeros(0, dtype=np.int64)
     return kept_pairs(episode.kept(episode.anno_type))
 

@@ -18,7 +18,10 @@ Conventions decided here:
   that round trips are lossless; `Episode.captions` gives them as `Caption` records.
 * **caption_status**: ``None`` = captioned, as every official file (the key is then absent from the
   file); ``"pending"`` = captions not made yet (left out of the frame index, text may be empty);
-  ``"none"`` = captioning deliberately skipped (text may be empty; still a training sample).
+  ``"na"`` = the VLM found no meaningful manipulation for the main hand (N/A): the episode is dropped,
+  i.e. kept on disk (its motion labeling is not lost, and captioning does not ask again) but never a
+  training sample, like the N/A segments the paper drops; ``"none"`` = captioning deliberately
+  skipped (text may be empty; still a training sample, e.g. `handvla motion`'s whole-video episode).
 * **Deprecated fields** (``video_clip_id_segment``, ``transl_camspace``, ``wrist``) and the
   informational statistics (``avg_speed``, ``total_rotvec_degree``, ``total_transl_dist``) may be
   left out; they are then filled on construction (zeros; ``transl_camspace = joints_camspace[:, 0] −
@@ -46,7 +49,9 @@ from handvla.episodes.motion import camera_motion, hand_motion_maxima, wrist_ste
 from handvla.episodes.text import SIDES, Caption, Side, check_text
 from handvla.geometry import rotate_to_camera, world_to_camera
 
-CAPTION_STATUSES: tuple[str, ...] = ("pending", "none")
+CAPTION_PENDING = "pending"
+CAPTION_NA = "na"
+CAPTION_STATUSES: tuple[str, ...] = (CAPTION_PENDING, CAPTION_NA, "none")
 NUM_BETAS = 10
 NUM_JOINTS = 21  # OpenPose order: wrist, thumb 1-4, index 5-8, middle 9-12, ring 13-16, pinky 17-20
 NUM_POSE_JOINTS = 15  # MANO order: index1-3, middle1-3, pinky1-3, ring1-3, thumb1-3
@@ -287,7 +292,7 @@ class Episode:
     total_rotvec_degree: float | None = None  # degrees, summed camera rotation between frames
     total_transl_dist: float | None = None  # metres, camera path length
     video_clip_id_segment: np.ndarray | None = None  # (T,) int64, deprecated
-    caption_status: str | None = None  # None (captioned), "pending" or "none"
+    caption_status: str | None = None  # None (captioned), "pending", "na" or "none"
     extra: dict[str, Any] = field(default_factory=dict)  # unknown keys, written back unchanged
 
     def __post_init__(self) -> None:
@@ -324,14 +329,14 @@ class Episode:
                 raise EpisodeError(side, f"has {track.num_frames} frames, the extrinsics {T}")
         if self.caption_status is not None and self.caption_status not in CAPTION_STATUSES:
             raise EpisodeError(
-                "caption_status", f"expected None, 'pending' or 'none', got {self.caption_status!r}"
+                "caption_status", f"expected None, 'pending', 'na' or 'none', got {self.caption_status!r}"
             )
         check_text(self.text, self.text_rephrase, T)
         if self.caption_status is None and not self.text[self.anno_type]:
             raise EpisodeError(
                 f"text.{self.anno_type}",
                 "a captioned episode needs a caption for its main hand (anno_type); "
-                "set caption_status to 'pending' or 'none' otherwise",
+                "set caption_status to 'pending', 'na' or 'none' otherwise",
             )
         self._fill_statistics()
         _check_extra(self.extra, (*EPISODE_KEYS, "caption_status"))
@@ -383,8 +388,14 @@ class Episode:
 
     @property
     def is_captioned(self) -> bool:
-        """False while captions are pending (such episodes are left out of the frame index)."""
-        return self.caption_status != "pending"
+        """False while captions are pending."""
+        return self.caption_status != CAPTION_PENDING
+
+    @property
+    def is_trainable(self) -> bool:
+        """Whether its frames may be training samples: captioned, and not dropped as N/A (the frame
+        index leaves every other episode out)."""
+        return self.is_captioned and self.caption_status != CAPTION_NA
 
     def captions(self, side: Side) -> list[Caption]:
         """The captions of ``side`` with their rephrasings."""
@@ -472,8 +483,23 @@ def _check_intrinsics(K: np.ndarray) -> None:
         )
 
 
-def _check_video_name(name: Any) -> None:
+def video_name_problem(name: Any) -> str | None:
+    """What makes ``name`` unusable as a video name, or None. The name is part of every episode file
+    name and of the official video file rules, so it must be a non-empty string without path
+    separators or control characters (a newline, a tab, ...), and encodable as UTF-8 (a file name
+    of undecodable bytes reaches Python as lone surrogates, which no file or JSON record can hold)."""
     if not isinstance(name, str) or not name:
-        raise EpisodeError("video_name", f"expected a non-empty string, got {name!r}")
-    if any(c in name for c in "/\\") or any(ord(c) < 32 for c in name):
-        raise EpisodeError("video_name", f"must not contain path separators or control characters: {name!r}")
+        return f"expected a non-empty string, got {name!r}"
+    if any(c in name for c in "/\\") or any(ord(c) < 32 or ord(c) == 127 for c in name):
+        return f"must not contain path separators or control characters: {name!r}"
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return f"is not valid UTF-8 text: {name!r}"
+    return None
+
+
+def _check_video_name(name: Any) -> None:
+    problem = video_name_problem(name)
+    if problem is not None:
+        raise EpisodeError("video_name", problem)

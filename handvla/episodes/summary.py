@@ -8,7 +8,7 @@ import numpy as np
 
 from handvla.episodes.frame_index import sample_frames
 from handvla.episodes.motion import camera_motion, wrist_steps
-from handvla.episodes.records import SIDES, Caption, Episode, Side
+from handvla.episodes.records import CAPTION_NA, CAPTION_PENDING, SIDES, Caption, Episode, Side
 from handvla.geometry import fov_from_intrinsics
 
 
@@ -101,7 +101,12 @@ def _opt(value: float | None, fmt: str) -> str:
 def format_summary(summary: EpisodeSummary) -> str:
     """Multi-line text of ``summary``."""
     s = summary
-    status = {None: "captioned", "pending": "captions pending", "none": "no captions"}[s.caption_status]
+    status = {
+        None: "captioned",
+        CAPTION_PENDING: "captions pending",
+        CAPTION_NA: "N/A: dropped (no meaningful manipulation)",
+        "none": "no captions",
+    }[s.caption_status]
     lines = [
         f"frames        {s.num_frames} (video frames {s.decode_frames[0]}..{s.decode_frames[1]})",
         f"video         {s.video_name}",

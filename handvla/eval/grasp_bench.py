@@ -35,6 +35,7 @@ from scipy.spatial import cKDTree
 from handvla import __version__
 from handvla.actions.instruction import parse_instruction
 from handvla.geometry import orthonormality_error, unproject
+from handvla.json_io import JSONFileError, read_json
 
 IMAGE_NAMES = ("image.png", "image.jpg")
 ITEM_JSON = "item.json"
@@ -94,11 +95,11 @@ def load_item(directory: str | Path) -> GraspItem:
     except OSError as exc:
         raise BenchmarkError(f"{images[0]}: unreadable image ({exc})") from None
     try:
-        meta = json.loads((directory / ITEM_JSON).read_text())
+        meta = read_json(directory / ITEM_JSON)
     except FileNotFoundError:
         raise BenchmarkError(f"{where}: no {ITEM_JSON}") from None
-    except json.JSONDecodeError as exc:
-        raise BenchmarkError(f"{where}/{ITEM_JSON}: not valid JSON ({exc})") from None
+    except JSONFileError as exc:
+        raise BenchmarkError(str(exc)) from None
     for key in ("instruction", "hand", "fov_deg", "state"):
         if key not in meta:
             raise BenchmarkError(f"{where}/{ITEM_JSON}: missing {key!r}")

@@ -8,12 +8,13 @@ recorded in each (``data_fraction`` at the top level or in ``settings``) on a lo
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+from handvla.json_io import read_json
 
 
 def nested_subset(episode_ids: Sequence[str], fraction: float, seed: int) -> list[str]:
@@ -47,7 +48,7 @@ def plot_scaling(
 
     points = []
     for path in results_files:
-        results = json.loads(Path(path).read_text())
+        results = read_json(path)
         try:
             fraction = _lookup(results, "data_fraction")
         except KeyError:

@@ -2,13 +2,12 @@
 
 Per video: the wrist speed of each hand with the cut points, the camera trajectory (top view and
 per-frame rotation), and for each episode its 8 overlay frames (the main hand's future palm
-trajectory drawn in), its instruction and rephrasings, or "captions pending".
+trajectory drawn in), its instruction and rephrasings, "captions pending", or "N/A: dropped".
 """
 
 from __future__ import annotations
 
 import html
-import json
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,9 @@ import numpy as np
 from handvla.episodes.dataset_dir import DatasetDir
 from handvla.episodes.motion import camera_motion
 from handvla.episodes.npy_io import read_episode
+from handvla.episodes.records import CAPTION_NA, CAPTION_PENDING
 from handvla.geometry import camera_centers
+from handvla.json_io import read_json
 from handvla.labeling.segment import Segment, SegmentConfig, wrist_speed
 
 REPORT_DIR = "report"
@@ -66,7 +67,7 @@ def write_video_report(dataset: DatasetDir, video_name: str, video: Path, fps: f
     out = dataset.root / REPORT_DIR / video_name
     out.mkdir(parents=True, exist_ok=True)
     motion = read_episode(work / "motion.npy")
-    segments = [Segment(**s) for s in json.loads((work / "segments.json").read_text())]
+    segments = [Segment(**s) for s in read_json(work / "segments.json")]
     images = _plots(motion, segments, fps, out)
     caption_motion = CaptionMotion.from_episode(motion)
     blocks = []
@@ -81,8 +82,10 @@ def write_video_report(dataset: DatasetDir, video_name: str, video: Path, fps: f
                 name = f"{path.stem}_{k}.jpg"
                 (out / name).write_bytes(data)
                 shots.append(f"<img src='{name}' height='120'>")
-            if episode.caption_status == "pending":
+            if episode.caption_status == CAPTION_PENDING:
                 text = "<i>captions pending</i>"
+            elif episode.caption_status == CAPTION_NA:
+                text = "<i>N/A: dropped (no meaningful manipulation; no training samples)</i>"
             else:
                 main = episode.text[episode.anno_type]
                 rephrase = episode.text_rephrase[episode.anno_type]

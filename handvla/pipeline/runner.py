@@ -3,6 +3,9 @@
 Videos are linked into ``DATASET_DIR/videos/`` (``dataset.json`` records that directory and, in its
 provenance, the original paths), processed independently (`process_video`), each outcome appended to
 ``manifest.jsonl``; finished videos are skipped on a rerun; the frame index is rebuilt at the end.
+The directory is locked for the run (`lock_dataset`: a concurrent ``process`` or ``caption`` on it
+fails at once, naming the holder). A video whose file name cannot name episodes (a newline, ...) is
+rejected before any work, recorded once in the manifest as failed, and not tried again on reruns.
 """
 
 from __future__ import annotations
@@ -16,8 +19,15 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from handvla.episodes.dataset_dir import DatasetDir, DatasetInfo, VideoSource, make_provenance
+from handvla.episodes.dataset_dir import (
+    DatasetDir,
+    DatasetInfo,
+    VideoSource,
+    lock_dataset,
+    make_provenance,
+)
 from handvla.episodes.frame_index import build_frame_index
+from handvla.episodes.records import video_name_problem
 from handvla.pipeline.report import write_index
 from handvla.pipeline.video_job import ProcessSettings, VideoRecord, is_done, process_video
 
@@ -45,8 +55,8 @@ def find_videos(inputs: Iterable[str | Path]) -> list[Path]:
     return videos
 
 
-def open_dataset(out: str | Path, name: str, videos: Sequence[Path], settings: ProcessSettings) -> DatasetDir:
-    """The dataset directory (created on the first run), with every video linked into ``videos/``."""
+def open_dataset(out: str | Path, name: str, settings: ProcessSettings) -> DatasetDir:
+    """The dataset directory (created on the first run)."""
     out = Path(out)
     if (out / "dataset.json").is_file():
         dataset = DatasetDir.open(out)
@@ -64,7 +74,12 @@ def open_dataset(out: str | Path, name: str, videos: Sequence[Path], settings: P
             ),
         )
         dataset = DatasetDir.create(out, info, exist_ok=True)
-    links = out / "videos"
+    return dataset
+
+
+def link_videos(dataset: DatasetDir, videos: Sequence[Path]) -> None:
+    """Link every video into the dataset's ``videos/`` under its video name."""
+    links = dataset.root / "videos"
     links.mkdir(exist_ok=True)
     for video in videos:
         link = links / f"{video.stem}.mp4"  # FFmpeg probes the container, whatever the extension
@@ -72,7 +87,6 @@ def open_dataset(out: str | Path, name: str, videos: Sequence[Path], settings: P
             if link.is_symlink():
                 link.unlink()
             os.symlink(video, link)
-    return dataset
 
 
 def _run_local(videos: list[Path], root: Path, settings: ProcessSettings, workers: int):
@@ -126,21 +140,69 @@ def process(
     on_record: Callable[[VideoRecord], None] | None = None,
 ) -> list[VideoRecord]:
     """Process every video of ``inputs`` into the dataset directory ``out``; returns this run's records
-    (videos finished by an earlier run are skipped and not returned)."""
+    (videos finished, or rejected for their file name, by an earlier run are skipped and not returned).
+    Raises `handvla.episodes.dataset_dir.DatasetBusyError` when another command holds ``out``."""
     settings = settings or ProcessSettings()
+    if executor not in ("local", "ray"):
+        raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")
     videos = find_videos(inputs)
     if not videos:
         raise ValueError("no videos to process")
-    dataset = open_dataset(out, name, videos, settings)
+    with lock_dataset(out, "process"):
+        return _process_locked(
+            videos, out, settings, name, workers, executor, ray_address, progress, on_record
+        )
+
+
+def _reject_bad_names(videos: Sequence[Path], dataset: DatasetDir) -> tuple[list[Path], list[VideoRecord]]:
+    """``(videos whose file name can name episodes, failed records of the others)``. Rejection is
+    decided by the name alone, so a video the manifest already records as rejected for the same
+    reason gets no new record (a rerun neither retries nor re-reports it)."""
+    recorded = {
+        (r.get("source"), r.get("error")) for r in dataset.read_manifest() if r.get("status") == "failed"
+    }
+    good, rejected = [], []
+    for video in videos:
+        problem = video_name_problem(video.stem)
+        if problem is None:
+            good.append(video)
+            continue
+        record = VideoRecord(
+            video=video.stem,
+            source=str(video),
+            status="failed",
+            error=f"{video}: the file name cannot name episodes (the video name {problem}); rename the file",
+        )
+        if (record.source, record.error) not in recorded:
+            rejected.append(record)
+    return good, rejected
+
+
+def _process_locked(
+    videos: list[Path],
+    out: str | Path,
+    settings: ProcessSettings,
+    name: str,
+    workers: int,
+    executor: str,
+    ray_address: str | None,
+    progress: bool,
+    on_record: Callable[[VideoRecord], None] | None,
+) -> list[VideoRecord]:
+    """`process`'s work, with the directory's lock held."""
+    dataset = open_dataset(out, name, settings)
+    videos, records = _reject_bad_names(videos, dataset)
+    for record in records:
+        dataset.append_manifest(asdict(record))
+        if on_record is not None:
+            on_record(record)
+    link_videos(dataset, videos)
     todo = [v for v in videos if not is_done(dataset, v.stem)]
-    records: list[VideoRecord] = []
     if todo:
         if executor == "local":
             stream = _run_local(todo, dataset.root, settings, workers)
-        elif executor == "ray":
-            stream = _run_ray(todo, dataset.root, settings, ray_address, workers)
         else:
-            raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")
+            stream = _run_ray(todo, dataset.root, settings, ray_address, workers)
         bar = tqdm(total=len(todo), desc="videos", unit="video", disable=not progress)
         for record in stream:
             dataset.append_manifest(asdict(record))

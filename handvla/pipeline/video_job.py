@@ -5,6 +5,13 @@ result exists, so a rerun after a crash redoes only what was not finished (the m
 records its settings and is redone, with the stages after it, when they changed). The episodes of a video
 are written last; a ``done.json`` marker written after them is what makes the video finished
 (episodes of an unfinished video are removed and rewritten on the next run).
+
+Captions follow the rule of `handvla caption` (`fill_episode_captions`): an episode whose main hand
+the VLM judges N/A is written with ``caption_status: "na"`` (dropped: never a training sample), and
+a failed segment caption does not fail the video: the episodes it overlaps are written pending (for
+`handvla caption` to retry) and the video's record says so. A display rotation (phone videos) is not
+applied, as decord and the official loader do not apply it either: the episodes' frames, intrinsics
+and hands are all in the stored orientation, and the record notes the rotation.
 """
 
 from __future__ import annotations
@@ -19,7 +26,9 @@ from typing import Any
 from handvla.episodes.atomic import atomic_write_text
 from handvla.episodes.dataset_dir import DatasetDir
 from handvla.episodes.npy_io import read_episode, write_episode
+from handvla.episodes.records import CAPTION_NA, CAPTION_PENDING
 from handvla.episodes.slicing import slice_episode
+from handvla.json_io import read_json
 from handvla.labeling.segment import Segment, SegmentConfig, segment_hand
 
 WORK_DIR = "work"
@@ -77,7 +86,7 @@ def _motion(video: Path, work: Path, settings: ProcessSettings, timings: dict, n
     path, key_path = work / "motion.npy", work / MOTION_SETTINGS_FILE
     key = _motion_key(settings)
     if path.is_file():
-        if not key_path.is_file() or json.loads(key_path.read_text()) == key:
+        if not key_path.is_file() or read_json(key_path) == key:
             return read_episode(path)
         notes.append("motion settings changed since the cached motion: relabelled")
         for stale in (path, work / "segments.json", work / "captions.json"):
@@ -102,7 +111,7 @@ def _motion(video: Path, work: Path, settings: ProcessSettings, timings: dict, n
 def _segments(motion: Any, fps: float, work: Path, config: SegmentConfig) -> list[Segment]:
     path = work / "segments.json"
     if path.is_file():
-        return [Segment(**s) for s in json.loads(path.read_text())]
+        return [Segment(**s) for s in read_json(path)]
     segments = []
     for side in ("left", "right"):
         hand = motion.hand(side)
@@ -113,7 +122,9 @@ def _segments(motion: Any, fps: float, work: Path, config: SegmentConfig) -> lis
 
 def _captions(
     video: Path, motion: Any, segments: list[Segment], work: Path, settings: ProcessSettings
-) -> list:
+) -> tuple[list, list]:
+    """``(captions, failed segment outcomes)`` of the video's segments; cached only when none failed
+    (a rerun of an unfinished video asks again for those, the VLM reply cache answering the rest)."""
     from handvla.labeling.caption.captioner import SegmentCaption, caption_segments
     from handvla.labeling.caption.render import CaptionMotion
     from handvla.labeling.caption.settings import VLMSettings
@@ -121,7 +132,7 @@ def _captions(
 
     path = work / "captions.json"
     if path.is_file():
-        return [SegmentCaption(**c) for c in json.loads(path.read_text())]
+        return [SegmentCaption(**c) for c in read_json(path)], []
     cache = settings.caption_cache or str(work.parent / "vlm-cache")
     client = VLMSettings(**settings.vlm).client(cache_dir=cache)
     failures: list = []
@@ -129,16 +140,23 @@ def _captions(
         captions = caption_segments(
             segments, frames, CaptionMotion.from_episode(motion), client, failures=failures
         )
-    if failures:
-        raise RuntimeError(f"captioning failed for {len(failures)} segment(s): {failures[0]}")
-    atomic_write_text(path, json.dumps([asdict(c) for c in captions]))
-    return captions
+    if not failures:
+        atomic_write_text(path, json.dumps([asdict(c) for c in captions]))
+    return captions, failures
 
 
-def _fps(video: Path) -> float:
+def _probe(video: Path, notes: list[str]) -> float:
+    """The video's frame rate (frames/s), opening it before any work so that an unreadable file fails
+    at once; a display rotation is noted (it is not applied, see the module doc)."""
     from handvla.video.reader import VideoReader
 
     with VideoReader(video) as reader:
+        if reader.rotation:
+            h, w = reader.height, reader.width
+            notes.append(
+                f"display rotation {reader.rotation} deg not applied: frames, intrinsics and hands are in "
+                f"the stored {w}x{h} orientation, as decord and the official loader decode the video"
+            )
         return float(reader.fps)
 
 
@@ -159,32 +177,42 @@ def process_video(video: str | Path, dataset_root: str | Path, settings: Process
         clock = now
 
     try:
+        fps = _probe(video, record.notes)
         motion = _motion(video, work, settings, record.timings, record.notes)
         lap("motion")
-        fps = _fps(video)
         segments = _segments(motion, fps, work, settings.segment)
         lap("segment")
-        captions = _captions(video, motion, segments, work, settings) if settings.vlm else None
+        captions, failures = None, []
+        if settings.vlm:
+            captions, failures = _captions(video, motion, segments, work, settings)
         lap("caption")
         for stale in dataset.episodes_dir.glob(f"{dataset.name}_{name}_ep_*.npy"):
             stale.unlink()
-        number = 0
-        for segment in sorted(segments, key=lambda s: (s.start, s.side)):
+        statuses = []
+        for number, segment in enumerate(sorted(segments, key=lambda s: (s.start, s.side))):
             episode = slice_episode(motion, segment.start, segment.end, segment.side)
             if captions is not None:
                 from handvla.labeling.caption.captioner import fill_episode_captions
 
-                episode = fill_episode_captions(episode, captions)
-                if episode.caption_status == "none":  # N/A: no meaningful manipulation
-                    continue
+                episode = fill_episode_captions(episode, captions, failures)
             dataset.write_episode(episode.replace(video_name=name), number)
-            number += 1
+            statuses.append(episode.caption_status)
         lap("episodes")
+        if failures:
+            record.notes.append(
+                f"captioning failed for {len(failures)} segment(s) (first: {failures[0].error}); "
+                f"{statuses.count(CAPTION_PENDING)} episode(s) left pending: `handvla caption` retries them"
+            )
+        if statuses.count(CAPTION_NA):
+            record.notes.append(
+                f"{statuses.count(CAPTION_NA)} episode(s) N/A (no meaningful manipulation): dropped "
+                "(caption_status 'na', no training samples)"
+            )
         from handvla.pipeline.report import write_video_report
 
         write_video_report(dataset, name, video, fps)
         lap("report")
-        record.episodes = number
+        record.episodes = len(statuses)
         record.status = "done"
         if not segments:
             record.notes.append("no hand segments (no hands detected, or too short)")

@@ -15,13 +15,14 @@ The values of ``human_pretrain`` / ``robot_finetune`` are the paper's and the of
 from __future__ import annotations
 
 import dataclasses
-import json
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
+
+from handvla.json_io import JSONFileError, parse_json
 
 
 class ConfigError(ValueError):
@@ -229,13 +230,15 @@ def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
 
 def _read_file(path: Path) -> dict[str, Any]:
     try:
-        text = path.read_text()
+        data = path.read_bytes()
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the config ({exc})") from None
     try:
-        raw = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise ConfigError(f"{path}: not valid JSON/YAML ({exc})") from None
+        raw = parse_json(data, path) if path.suffix == ".json" else yaml.safe_load(data)
+    except JSONFileError as exc:
+        raise ConfigError(str(exc)) from None
+    except (yaml.YAMLError, RecursionError) as exc:
+        raise ConfigError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: the config must be a mapping")
     base = raw.pop("base", None)  # a file may start from a shipped config

@@ -33,6 +33,7 @@ from handvla.data.mixture import WeightedMixtureSampler, mixture_weights
 from handvla.data.robot_sample import read_tele_episode
 from handvla.data.sources import EpisodeSource, SourceError, open_sources
 from handvla.data.statistics import human_statistics, robot_statistics
+from handvla.json_io import JSONFileError, read_json
 from handvla.train.config import DataSection
 
 SPLIT_FILE = "split.json"
@@ -181,8 +182,13 @@ def read_split(path: str | Path) -> dict[str, list[str]]:
     path = Path(path)
     if path.is_dir():
         path = path / SPLIT_FILE
-    raw = json.loads(path.read_text())
-    if raw.get("format") != "handvla-split":
+    try:
+        raw = read_json(path)
+    except FileNotFoundError:
+        raise DataError(f"{path}: no such split file") from None
+    except JSONFileError as exc:
+        raise DataError(str(exc)) from None
+    if not isinstance(raw, dict) or raw.get("format") != "handvla-split":
         raise DataError(f"{path}: not a handvla split file")
     return {name: list(d["validation"]) for name, d in raw["datasets"].items()}
 

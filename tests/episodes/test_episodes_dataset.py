@@ -79,21 +79,34 @@ def test_dataset_json_round_trip(dataset: DatasetDir):
     ("content", "message"),
     [
         ("not json", "not valid JSON"),
-        ("[]", "expected a JSON object"),
-        ("{}", "missing 'name'"),
+        ("[]", "the file must be a JSON object, got an array"),
+        ("{}", "missing field 'name'"),
+        ('{"name": 3}', "field 'name' must be a string, got an integer"),
+        ('{"name": "a", "videos": "abc"}', "field 'videos' must be an object, got a string"),
+        ('{"name": "a", "videos": {"directory": 7}}', "field 'videos.directory' must be a string, got an"),
+        ('{"name": "a", "videos": {"directory": ""}}', "videos.directory must be a non-empty string"),
+        ('{"name": "a", "format_version": "1"}', "field 'format_version' must be an integer, got a string"),
+        ('{"name": "a", "format_version": true}', "field 'format_version' must be an integer, got a boolean"),
+        ('{"name": "a", "provenance": null}', "field 'provenance' must be an object, got null"),
+        ('{"name": "a", "video": {}}', "unknown field 'video'"),
         ('{"name": "a_b"}', "invalid dataset name"),
         ('{"name": "a", "format_version": 99}', "not supported"),
         ('{"name": "a", "format": "other"}', "not 'handvla-dataset'"),
         ('{"name": "a", "videos": {"pattern": "{name}.mp4"}}', "not a pattern of"),
         ('{"name": "a", "videos": {"pattern": "x.mp4"}}', "must contain"),
-        ('{"name": "a", "videos": {"size": 3}}', "unexpected keyword"),
+        ('{"name": "a", "videos": {"size": 3}}', "unknown field 'videos.size'"),
+        ('{"name": "a", "provenance": ' + "[" * 100_000, "nested too deeply"),
+        ('{"name": "a", "provenance": {"n": ' + "9" * 5000 + "}}", "a number too long to read"),
+        (b'{"name": "caf\xe9"}', "not UTF-8 text"),
     ],
 )
-def test_bad_dataset_json(tmp_path: Path, content: str, message: str):
-    (tmp_path / "dataset.json").write_text(content)
-    with pytest.raises(DatasetError, match=message) as info:
+def test_bad_dataset_json(tmp_path: Path, content: str | bytes, message: str):
+    path = tmp_path / "dataset.json"
+    path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    with pytest.raises(DatasetError) as info:
         DatasetDir.open(tmp_path)
-    assert "dataset.json" in str(info.value)
+    assert str(info.value).startswith(f"{path}: ") and message in str(info.value)
+    assert "\n" not in str(info.value)
 
 
 def test_missing_dataset(tmp_path: Path):
@@ -137,6 +150,15 @@ def test_build_and_read_frame_index(dataset: DatasetDir):
     again = read_frame_index(dataset.root)
     np.testing.assert_array_equal(again.index_frame_pair, index.index_frame_pair)
     np.testing.assert_array_equal(again.index_to_episode_id, index.index_to_episode_id)
+
+
+def test_an_na_episode_is_listed_without_samples(dataset: DatasetDir):
+    na = make_synthetic_episode(7, seed=4, video_name="vid", caption_status="na")
+    assert na.is_captioned and not na.is_trainable and sample_frames(na).size == 0
+    dataset.write_episode(na, 2)
+    index = build_frame_index(dataset.root)
+    assert index.index_to_episode_id.tolist()[-1] == "test-set_vid_ep_000002"
+    assert index.samples_per_episode().tolist() == [9, 3, 0, 3, 0] and len(index) == 15
 
 
 def test_index_of_an_invalid_episode_names_it(dataset: DatasetDir):
@@ -193,6 +215,46 @@ def test_manifest(dataset: DatasetDir):
     assert records[1]["error"] == "decode\nfailed"
     append_manifest(dataset.manifest_path, {"video": "next"})  # starts a new line after the torn one
     assert [r["video"] for r in read_manifest(dataset.manifest_path)] == ["P01_01", "vid", "next"]
-    dataset.manifest_path.write_text("[1, 2]\n")
-    with pytest.raises(DatasetError, match="expected a JSON object"):
-        read_manifest(dataset.manifest_path)
+    with open(dataset.manifest_path, "ab") as f:
+        f.write('{"video": "caf\u00e9'.encode()[:-1])  # torn inside a multi-byte character
+    append_manifest(dataset.manifest_path, {"video": "last"})
+    assert [r["video"] for r in read_manifest(dataset.manifest_path)] == ["P01_01", "vid", "next", "last"]
+    for line, message in (("[1, 2]", "expected a JSON object"), ("[" * 100_000, "nested too deeply")):
+        dataset.manifest_path.write_text('{"video": "a"}\n' + line + "\n")
+        with pytest.raises(DatasetError) as info:
+            read_manifest(dataset.manifest_path)
+        assert str(info.value).startswith(f"{dataset.manifest_path}:2: ") and message in str(info.value)
+
+
+def test_a_locked_dataset_refuses_a_second_holder_until_the_first_exits(tmp_path: Path):
+    import os
+    import subprocess
+    import sys
+
+    from handvla.episodes.dataset_dir import DatasetBusyError, lock_dataset
+
+    root = tmp_path / "ds"
+    with lock_dataset(root, "process"):
+        with pytest.raises(DatasetBusyError) as info:
+            with lock_dataset(root, "caption"):
+                pass
+        assert str(info.value).startswith(f"{root}: in use by `handvla process` (pid {os.getpid()} on ")
+    with lock_dataset(root, "caption"):  # released on exit
+        pass
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from handvla.episodes.dataset_dir import lock_dataset\n"
+         f"with lock_dataset({str(root)!r}, 'process'):\n print('held', flush=True); sys.stdin.read()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline() == "held\n"
+        with pytest.raises(DatasetBusyError, match=f"pid {holder.pid} on "):
+            with lock_dataset(root, "caption"):
+                pass
+    finally:
+        holder.kill()  # killed, not released: the kernel drops the lock
+        holder.wait()
+        holder.stdin.close()
+        holder.stdout.close()
+    with lock_dataset(root, "caption"):
+        pass

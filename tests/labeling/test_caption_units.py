@@ -12,6 +12,7 @@ from handvla.episodes.synthetic import make_synthetic_episode
 from handvla.labeling.caption import (
     CaptionMotion,
     SegmentCaption,
+    SegmentOutcome,
     VLMSettings,
     VLMSettingsError,
     episode_text,
@@ -221,6 +222,21 @@ def test_settings_errors(tmp_path):
         resolve_vlm_settings(config_path=bad, env={})
     with pytest.raises(VLMSettingsError, match="cannot read"):
         resolve_vlm_settings(config_path=tmp_path / "missing.yaml", env={})
+    for name, content, message in (
+        ("deep.json", b'{"model": ' + b"[" * 100_000, "nested too deeply"),
+        ("latin1.json", b'{"model": "caf\xe9"}', "not UTF-8 text"),
+        ("long.json", b'{"model": ' + b"1" * 5000 + b"}", "a number too long to read"),
+        ("deep.yaml", b"model: " + b"[" * 100_000, "not valid YAML"),
+    ):
+        path = tmp_path / name
+        path.write_bytes(content)
+        with pytest.raises(VLMSettingsError) as err:
+            resolve_vlm_settings(config_path=path, env={})
+        assert (
+            str(err.value).startswith(f"{path}: ")
+            and message in str(err.value)
+            and "\n" not in str(err.value)
+        )
 
 
 def test_episode_text_and_fill():
@@ -240,7 +256,21 @@ def test_episode_text_and_fill():
     filled = fill_episode_captions(episode, captions)
     assert filled.caption_status is None and filled.main_caption == "Pour the water."
     assert [c.rephrasings for c in filled.captions("left")] == [tuple("klmno")]
-    none = fill_episode_captions(episode, captions[3:])
-    assert none.caption_status == "none" and none.text["right"] == []
+    na = fill_episode_captions(episode, captions[3:])  # the main hand has no caption: N/A, dropped
+    assert na.caption_status == "na" and na.text["right"] == [] and not na.is_trainable
+    assert na.text["left"] == [("Hold the bowl.", (20, 30))]
     local = fill_episode_captions(episode, [SegmentCaption("right", 0, 30, "Wave.")], local=True)
     assert local.text["right"] == [("Wave.", (0, 30))]
+
+
+def test_a_failed_segment_leaves_the_episodes_it_overlaps_pending():
+    episode = make_synthetic_episode(30, first_frame=100, both_hands=True, caption_status="pending")
+    captions = [SegmentCaption("right", 100, 130, "Pick up the cup.")]
+    elsewhere = SegmentOutcome("left", 130, 160, "error", error="left [130, 160): timed out")
+    assert fill_episode_captions(episode, captions, [elsewhere]).caption_status is None
+    for side in ("right", "left"):  # a failure of either hand inside the episode
+        failed = SegmentOutcome(side, 125, 140, "error", error=f"{side} [125, 140): timed out")
+        kept = fill_episode_captions(episode, captions, [failed])
+        assert kept.caption_status == "pending" and kept.text == episode.text
+    local = SegmentOutcome("right", 0, 5, "error", error="right [0, 5): timed out")
+    assert fill_episode_captions(episode, captions, [local], local=True).caption_status == "pending"

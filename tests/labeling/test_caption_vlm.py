@@ -194,7 +194,7 @@ def test_caption_command_fills_pending_episodes(server, tmp_path):
     args = ["caption", str(dataset.root), "--vlm-base-url", server.base_url, "--vlm-model", "m"]
     result = CliRunner().invoke(app, args, env={"OPENAI_API_KEY": "sk-env"})
     assert result.exit_code == 1, result.output  # the episode of the missing video failed
-    assert "2 captioned, 1 without a meaningful action (none), 1 failed (still pending), 1 already done" in (
+    assert "2 captioned, 1 N/A (dropped: no meaningful action), 1 failed (still pending), 1 already done" in (
         result.output
     )
     assert "FAILED test_gone_ep_000004" in result.output
@@ -206,10 +206,12 @@ def test_caption_command_fills_pending_episodes(server, tmp_path):
     assert first.captions("right")[0].rephrasings == tuple(f"Pick up the cup ({k})" for k in range(1, 6))
     assert first.text["left"] == [] and second.text["left"] == [("Open the lid.", (0, 30))]
     assert done.main_caption not in (None, "Pick up the cup.")  # untouched
-    assert na.caption_status == "none" and gone.caption_status == "pending"
+    # the N/A episode is dropped as `handvla process` drops it: kept, marked "na", no samples
+    assert na.caption_status == "na" and na.text["right"] == [] and gone.caption_status == "pending"
     index = read_frame_index(dataset.root)
     sampled = {str(index.index_to_episode_id[e]) for e in index.index_frame_pair[:, 0]}
-    assert sampled == set(ids[:4])  # the pending episode has no samples
+    assert sampled == set(ids[:3])  # neither the N/A nor the pending episode has samples
+    assert set(map(str, index.index_to_episode_id)) == set(ids)
     hits = server.hits
 
     # a rerun sends nothing: the captioned episodes are done, the failed one fails before any request

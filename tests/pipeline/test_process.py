@@ -3,6 +3,7 @@ is seeded with synthetic whole-video episodes so these tests run fast; the real 
 in the tests of handvla.labeling.motion and in test_process_real_clip."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from handvla.episodes.dataset_dir import DatasetDir
 from handvla.episodes.npy_io import read_episode, write_episode
 from handvla.episodes.synthetic import make_synthetic_episode
 from handvla.episodes.validate import validate_paths
+from handvla.labeling.caption.client import VLMClient
 from handvla.pipeline.runner import process
 from handvla.pipeline.video_job import WORK_DIR, ProcessSettings
 from handvla.video.writer import write_video
@@ -231,3 +233,147 @@ def test_report_renders_in_a_headless_browser(tmp_path):
         check=True, timeout=120, capture_output=True, text=True,
     ).stdout  # fmt: skip
     assert dom.count("<img") >= 10 and "captions pending" in dom
+
+
+def _vlm_settings(server) -> ProcessSettings:
+    return ProcessSettings(vlm={"base_url": server.base_url, "model": "test", "api_key": "sk-t"})
+
+
+def _video_segments(out, video):
+    """The segments `process` cuts the seeded motion of ``video`` into (video frames), in the order of
+    its episode numbers."""
+    from handvla.labeling.segment import SegmentConfig, segment_hand
+
+    motion = read_episode(out / WORK_DIR / video.stem / "motion.npy")
+    segments = []
+    for side in ("left", "right"):
+        hand = motion.hand(side)
+        segments += segment_hand(hand.transl_worldspace, hand.kept, 30.0, side, SegmentConfig())
+    return sorted(segments, key=lambda s: (s.start, s.side))
+
+
+def _overlap(a, b) -> bool:
+    return a.start < b.end and b.start < a.end
+
+
+def test_process_drops_na_episodes_and_leaves_failed_captions_pending(tmp_path, vlm_server):
+    """The caption rule of `handvla caption`: an N/A main hand is written with caption_status "na" (no
+    samples), a failed segment caption leaves the episodes it overlaps pending (the video is done, its
+    record says so), and `handvla caption` later captions exactly those."""
+    from handvla.episodes.frame_index import read_frame_index
+    from handvla.labeling.caption.dataset import caption_dataset
+
+    video = _video(tmp_path / "v.mp4")
+    out = tmp_path / "ds"
+    _seed_motion(out, video)
+    segments = _video_segments(out, video)  # episode k is segments[k]
+    starts = [s.start for s in segments]
+    unique = [s for s in segments if starts.count(s.start) == 1]  # the server tells segments by start
+    failed = min(unique, key=lambda s: sum(_overlap(s, o) for o in segments))
+    na = next(s for s in unique if not _overlap(s, failed))
+    expected = ["pending" if _overlap(s, failed) else "na" if s is na else None for s in segments]
+    assert {"pending", "na", None} <= set(expected), segments
+    vlm_server.require_trajectory = False  # the synthetic motion is not in view of these tiny frames
+    vlm_server.default_answer = "Pick up the cup with the {side} hand."
+    vlm_server.answers = {(na.side, na.start): "N/A"}
+    vlm_server.malformed = {failed.start}
+    (record,) = process([video], out, _vlm_settings(vlm_server), name="test", progress=False)
+    assert record.status == "done" and record.episodes == len(segments), record
+    left_pending = f"{expected.count('pending')} episode(s) left pending"
+    assert any("captioning failed for 1 segment(s)" in n and left_pending in n for n in record.notes)
+    assert any("1 episode(s) N/A" in n for n in record.notes)
+    dataset = DatasetDir.open(out)
+    files = dataset.episode_files()
+    episodes = [read_episode(f) for f in files]
+    assert [e.caption_status for e in episodes] == expected
+    assert [(e.anno_type, int(e.video_decode_frame[0])) for e in episodes] == [
+        (s.side, s.start) for s in segments
+    ]
+    dropped = episodes[expected.index("na")]
+    assert dropped.text[na.side] == [] and not dropped.is_trainable
+    assert all(
+        e.text == {"left": [], "right": []} for e, x in zip(episodes, expected, strict=True) if x == "pending"
+    )
+    assert all(c.valid for c in validate_paths(files))
+    index = read_frame_index(out)
+    sampled = {str(index.index_to_episode_id[e]) for e in index.index_frame_pair[:, 0]}
+    assert sampled == {f.stem for f, x in zip(files, expected, strict=True) if x is None}
+    manifest = dataset.read_manifest()
+    assert [m["status"] for m in manifest] == ["done"] and manifest[0]["notes"] == record.notes
+
+    vlm_server.malformed = set()
+    client = VLMClient(vlm_server.base_url, "test", cache_dir=out / WORK_DIR / "vlm-cache")
+    report = caption_dataset(out, client)
+    pending = {f.stem for f, x in zip(files, expected, strict=True) if x == "pending"}
+    assert set(report.captioned + report.dropped) == pending and not report.failed
+    assert report.skipped == len(files) - len(pending)
+    after = [read_episode(f).caption_status for f in files]
+    assert "pending" not in after and after[expected.index("na")] == "na"
+
+
+def test_a_second_run_on_a_locked_dataset_fails_at_once(tmp_path, vlm_server):
+    from handvla.episodes.dataset_dir import DatasetBusyError, lock_dataset
+    from handvla.labeling.caption.dataset import caption_dataset
+
+    video = _video(tmp_path / "v.mp4")
+    out = tmp_path / "ds"
+    _seed_motion(out, video)
+    process([video], out, ProcessSettings(), name="test", progress=False)
+    client = VLMClient(vlm_server.base_url, "test")
+    with lock_dataset(out, "process"):
+        for run in (
+            lambda: process([video], out, ProcessSettings(), name="test", progress=False),
+            lambda: caption_dataset(out, client),
+        ):
+            with pytest.raises(DatasetBusyError) as err:
+                run()
+            assert str(out) in str(err.value) and f"pid {os.getpid()}" in str(err.value)
+            assert "`handvla process`" in str(err.value)
+        result = CliRunner().invoke(app, ["process", str(video), "--out", str(out), "--name", "test"])
+        assert result.exit_code == 2 and f"{out}: in use by `handvla process`" in result.output
+    assert vlm_server.hits == 0 and len(DatasetDir.open(out).read_manifest()) == 1
+    with lock_dataset(out, "caption"):  # released: the next holder gets it
+        pass
+    assert process([video], out, ProcessSettings(), name="test", progress=False) == []
+
+
+def test_a_bad_file_name_is_rejected_before_any_work_and_only_once(tmp_path, monkeypatch):
+    from handvla.labeling import motion as motion_module
+
+    def no_motion(path, options):
+        raise AssertionError(f"motion labeling ran on {path}")
+
+    monkeypatch.setattr(motion_module, "label_motion", no_motion)
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    bad = _video(videos / "two\nlines.mp4")
+    good = _video(videos / "good.mp4")
+    out = tmp_path / "ds"
+    _seed_motion(out, good)
+    records = {r.video: r for r in process([videos], out, ProcessSettings(), name="test", progress=False)}
+    rejected = records[bad.stem]
+    assert rejected.status == "failed" and str(bad) in rejected.error
+    assert "control characters" in rejected.error and "rename the file" in rejected.error
+    assert records["good"].status == "done"
+    assert not (out / WORK_DIR / bad.stem).exists() and not (out / "videos" / f"{bad.stem}.mp4").exists()
+    manifest = DatasetDir.open(out).read_manifest()
+    assert [m["video"] for m in manifest] == [bad.stem, "good"]
+    # a rerun neither retries it nor records it again
+    assert process([videos], out, ProcessSettings(), name="test", progress=False) == []
+    assert DatasetDir.open(out).read_manifest() == manifest
+
+
+def test_a_display_rotation_is_noted_in_the_manifest(tmp_path):
+    video = tmp_path / "phone.mp4"
+    write_video(video, [np.full((48, 64, 3), 4 * k, np.uint8) for k in range(60)], fps=30, rotation=90)
+    out = tmp_path / "ds"
+    _seed_motion(out, video)
+    (record,) = process([video], out, ProcessSettings(), name="test", progress=False)
+    assert record.status == "done"
+    (note,) = [n for n in record.notes if "rotation" in n]
+    assert "display rotation 90 deg not applied" in note and "64x48" in note
+    assert DatasetDir.open(out).read_manifest()[0]["notes"] == record.notes
+    upright = _video(tmp_path / "upright.mp4")
+    _seed_motion(out, upright)
+    (record,) = process([upright], out, ProcessSettings(), name="test", progress=False)
+    assert not any("rotation" in n for n in record.notes)

@@ -5,7 +5,8 @@ sources such as `VideoReader` are not thread-safe) and sends its two requests on
 ``client.concurrency`` workers; a segment whose requests fail gets an error outcome and the others go
 on. `caption_segments` keeps the captioned segments (``N/A`` ones are dropped) and merges adjacent
 segments of a hand with the same instruction (`merge_adjacent`). `episode_text` /
-`fill_episode_captions` turn the captions of a video into an episode's ``text`` / ``text_rephrase``.
+`fill_episode_captions` turn the captions of a video into an episode's ``text`` / ``text_rephrase``
+and its ``caption_status`` (pending after a failure, ``"na"`` when its main hand has no caption).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from handvla.episodes.records import CAPTION_NA
 from handvla.labeling.caption.client import VLMClient, VLMError
 from handvla.labeling.caption.prompts import (
     NUM_REPHRASINGS,
@@ -219,12 +221,26 @@ def episode_text(
     return text, rephrase
 
 
-def fill_episode_captions(episode: Any, captions: Iterable[SegmentCaption], local: bool = False) -> Any:
-    """A copy of `handvla.episodes.records.Episode` ``episode`` with ``text`` / ``text_rephrase``
-    from ``captions`` (ranges of video frames, or of episode frames when ``local``; see
-    `episode_text`); ``caption_status`` becomes None (captioned), or ``"none"`` when no caption
-    covers the main hand."""
+def fill_episode_captions(
+    episode: Any,
+    captions: Iterable[SegmentCaption],
+    failures: Iterable[SegmentOutcome] = (),
+    local: bool = False,
+) -> Any:
+    """The captioned copy of `handvla.episodes.records.Episode` ``episode``: the one rule of both
+    `handvla process` and `handvla caption`, so that a video gives the same episodes either way.
+
+    ``captions`` and ``failures`` (outcomes with status ``"error"``) are ranges of video frames, or of
+    episode frames when ``local``. A failure overlapping the episode leaves it as it is (still
+    pending: `handvla caption` captions it later, whole, rather than with a hole); otherwise
+    ``text`` / ``text_rephrase`` come from the captions (see `episode_text`) and ``caption_status``
+    becomes None (captioned), or ``"na"`` when no caption covers the main hand: the VLM judged it
+    N/A, and the episode is dropped (never a training sample; see `handvla.episodes.records`)."""
     frames = np.arange(episode.num_frames) if local else episode.video_decode_frame
+    for failure in failures:
+        a, b = episode_range(frames, failure.start, failure.end)
+        if b > a:
+            return episode
     text, rephrase = episode_text(frames, captions, episode.anno_type)
-    status = None if text[episode.anno_type] else "none"
+    status = None if text[episode.anno_type] else CAPTION_NA
     return episode.replace(text=text, text_rephrase=rephrase, caption_status=status)

@@ -5,9 +5,12 @@ Each episode with ``caption_status == "pending"`` is captioned on its own frames
 frames when it is kept on at least ``sub_min_kept`` of the episode. Frames come from the dataset's
 video (``DatasetDir.video_path(video_name)``, decoded at ``video_decode_frame``). Prompt images are
 rendered in the calling thread while the requests of earlier episodes run on the client's thread
-pool. An episode is rewritten (atomically) only when all its requests succeeded, so a failed one
-stays pending for the next run, and replies are cached, so a rerun sends only what failed. The frame
-index is rebuilt at the end.
+pool. Episodes get their captions by the rule `handvla process` uses (`fill_episode_captions`): one
+whose main hand the VLM judges N/A is dropped, i.e. rewritten with ``caption_status: "na"`` (kept on
+disk, never a training sample, not asked again); one with a failed request is not rewritten, so it
+stays pending for the next run, and replies are cached, so a rerun sends only what failed. Writes
+are atomic, the directory is locked for the run (`lock_dataset`: a concurrent ``caption`` or
+``process`` fails at once), and the frame index is rebuilt at the end.
 """
 
 from __future__ import annotations
@@ -20,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from handvla.episodes.dataset_dir import DatasetDir
+from handvla.episodes.dataset_dir import DatasetDir, lock_dataset
 from handvla.episodes.frame_index import build_frame_index
 from handvla.episodes.npy_io import read_episode, write_episode
-from handvla.episodes.records import Episode
+from handvla.episodes.records import CAPTION_PENDING, Episode
 from handvla.labeling.caption.captioner import (
     CaptionOptions,
     SegmentOutcome,
@@ -45,7 +48,7 @@ class DatasetCaptionReport:
     """What `caption_dataset` did."""
 
     captioned: list[str] = field(default_factory=list)  # episode ids now captioned
-    no_caption: list[str] = field(default_factory=list)  # ids now "none" (N/A main hand)
+    dropped: list[str] = field(default_factory=list)  # ids now "na" (N/A main hand: no samples)
     failed: dict[str, str] = field(default_factory=dict)  # id -> why (still pending)
     skipped: int = 0  # episodes that were not pending
 
@@ -69,11 +72,23 @@ def caption_dataset(
     progress: Callable[[str, str], None] | None = None,
 ) -> DatasetCaptionReport:
     """Caption every pending episode of the dataset directory ``root`` and rebuild its frame index;
-    ``progress(episode_id, status)`` is called per finished episode."""
+    ``progress(episode_id, status)`` is called per finished episode. Raises
+    `handvla.episodes.dataset_dir.DatasetBusyError` when another command holds the directory."""
+    dataset = DatasetDir.open(root)
+    with lock_dataset(dataset.root, "caption"):
+        return _caption_pending(dataset, client, options or CaptionOptions(), sub_min_kept, progress)
+
+
+def _caption_pending(
+    dataset: DatasetDir,
+    client: VLMClient,
+    options: CaptionOptions,
+    sub_min_kept: float,
+    progress: Callable[[str, str], None] | None,
+) -> DatasetCaptionReport:
+    """`caption_dataset`'s work, with the directory's lock held."""
     from handvla.video.reader import VideoReader
 
-    options = options or CaptionOptions()
-    dataset = DatasetDir.open(root)
     report = DatasetCaptionReport()
     jobs: dict[str, tuple[Path, Episode, list[futures.Future]]] = {}
     max_queued = 4 * client.concurrency
@@ -81,21 +96,21 @@ def caption_dataset(
     def finish(eid: str) -> None:
         path, episode, fs = jobs.pop(eid)
         outcomes: list[SegmentOutcome] = [f.result() for f in fs]
-        errors = [o.error for o in outcomes if o.status == "error"]
-        if errors:
-            report.failed[eid] = "; ".join(str(e) for e in errors)
+        failures = [o for o in outcomes if o.status == "error"]
+        captions = merge_adjacent([o.caption for o in outcomes if o.caption is not None])
+        filled = fill_episode_captions(episode, captions, failures, local=True)
+        if filled.caption_status == CAPTION_PENDING:
+            report.failed[eid] = "; ".join(str(o.error) for o in failures)
         else:
-            captions = merge_adjacent([o.caption for o in outcomes if o.caption is not None])
-            filled = fill_episode_captions(episode, captions, local=True)
             write_episode(path, filled)
-            (report.captioned if filled.caption_status is None else report.no_caption).append(eid)
+            (report.captioned if filled.caption_status is None else report.dropped).append(eid)
         if progress is not None:
-            progress(eid, "failed" if errors else "captioned")
+            progress(eid, "failed" if failures else "captioned")
 
     pending = []
     for path in dataset.episode_files():
         episode = read_episode(path)
-        if episode.caption_status == "pending":
+        if episode.caption_status == CAPTION_PENDING:
             pending.append((path, episode))
         else:
             report.skipped += 1

@@ -13,7 +13,6 @@ pipeline leaves captions pending); a base URL without a model is an error.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -21,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+
+from handvla.json_io import JSONFileError, parse_json
 
 FIELDS = ("base_url", "model", "api_key")
 ENV_VARS = {"base_url": "OPENAI_BASE_URL", "model": "HANDVLA_VLM_MODEL", "api_key": "OPENAI_API_KEY"}
@@ -53,15 +54,15 @@ def read_config(path: str | Path) -> dict[str, str]:
     """The endpoint fields of a JSON / YAML config file."""
     path = Path(path).expanduser()
     try:
-        text = path.read_text(encoding="utf-8")
+        raw = path.read_bytes()
     except OSError as err:
         raise VLMSettingsError(f"{path}: cannot read the VLM config ({err.strerror or err})") from None
     try:
-        data = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
-    except (ValueError, yaml.YAMLError) as err:
-        raise VLMSettingsError(
-            f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {err}"
-        ) from None
+        data = parse_json(raw, path) if path.suffix.lower() == ".json" else yaml.safe_load(raw)
+    except JSONFileError as err:
+        raise VLMSettingsError(str(err)) from None
+    except (yaml.YAMLError, RecursionError) as err:
+        raise VLMSettingsError(f"{path}: not valid YAML ({' '.join(str(err).split())})") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
