@@ -31,6 +31,11 @@ class ChatServer(ThreadingHTTPServer):
     Rephrase requests get 5 variants of the quoted instruction. ``failures`` holds statuses (or
     ``(status, retry_after)``) served before any real answer; ``malformed`` the start frames whose
     instruction request gets a non-JSON body; ``delay`` seconds are slept per request.
+
+    Hostile endpoints, for the client's bounds: ``trickle`` > 0 writes every response (status line
+    and headers included) one byte per ``trickle`` seconds; ``reply_padding`` pads every JSON body
+    with that many spaces, and ``send_length = False`` leaves out ``Content-Length`` (the body then
+    ends when the connection closes).
     """
 
     daemon_threads = True
@@ -52,6 +57,9 @@ class ChatServer(ThreadingHTTPServer):
         self.inflight = 0
         self.max_inflight = 0
         self.rephrase_style = "json"
+        self.trickle = 0.0
+        self.reply_padding = 0
+        self.send_length = True
 
     def handle_error(self, request, client_address) -> None:
         if not isinstance(sys.exc_info()[1], ConnectionError):  # a client that timed out and left
@@ -86,10 +94,19 @@ class Handler(BaseHTTPRequestHandler):
         pass
 
     def _send(self, status: int, body: bytes, headers: dict | None = None) -> None:
+        s = self.server
+        body += b" " * s.reply_padding
+        headers = {"Content-Type": "application/json", **(headers or {})}
+        if s.send_length:
+            headers["Content-Length"] = str(len(body))
+        if s.trickle > 0:
+            head = f"HTTP/1.0 {status} Trickle\r\n" + "".join(f"{k}: {v}\r\n" for k, v in headers.items())
+            for byte in (head + "\r\n").encode() + body:
+                self.wfile.write(bytes([byte]))
+                time.sleep(s.trickle)
+            return
         self.send_response(status)
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(body)))
-        for k, v in (headers or {}).items():
+        for k, v in headers.items():
             self.send_header(k, v)
         self.end_headers()
         self.wfile.write(body)

@@ -11,10 +11,12 @@ from handvla.cli.common import (
     EXIT_ERROR,
     EXIT_INVALID,
     VlmApiKey,
+    VlmApiKeyFile,
     VlmBaseUrl,
     VlmConfig,
     VlmModel,
     clean_errors,
+    secret_option,
 )
 
 
@@ -23,12 +25,15 @@ def caption(
     vlm_base_url: VlmBaseUrl = None,
     vlm_model: VlmModel = None,
     vlm_api_key: VlmApiKey = None,
+    vlm_api_key_file: VlmApiKeyFile = None,
     vlm_config: VlmConfig = None,
     cache_dir: Annotated[
         Path | None, typer.Option(help="Where replies are cached (default: DATASET/work/vlm-cache).")
     ] = None,
     concurrency: Annotated[int, typer.Option(min=1, help="Requests in flight at once.")] = 4,
-    timeout: Annotated[float, typer.Option(min=1.0, help="Seconds per HTTP request.")] = 60.0,
+    timeout: Annotated[
+        float, typer.Option(min=1.0, help="Seconds per HTTP request, connect and the whole reply included.")
+    ] = 60.0,
     max_retries: Annotated[int, typer.Option(min=0, help="Retries per request (429 / 5xx / network).")] = 5,
 ) -> None:
     """Caption every episode whose caption_status is "pending", then rebuild the frame index; episodes
@@ -39,7 +44,12 @@ def caption(
 
     with clean_errors():
         vlm = resolve_vlm_settings(
-            {"base_url": vlm_base_url, "model": vlm_model, "api_key": vlm_api_key}, vlm_config
+            {
+                "base_url": vlm_base_url,
+                "model": vlm_model,
+                "api_key": secret_option(vlm_api_key, vlm_api_key_file, "vlm-api-key"),
+            },
+            vlm_config,
         )
         if vlm is None:
             typer.echo(

@@ -23,8 +23,35 @@ def clean_errors() -> Iterator[None]:
         raise typer.Exit(EXIT_ERROR) from None
 
 
+def secret_option(value: str | None, file: Path | None, option: str) -> str | None:
+    """The secret given as ``--<option>`` (``value``) or in ``--<option>-file`` (the file's text,
+    surrounding whitespace stripped), None when neither is given. A secret on the command line is
+    visible to every user of the machine in the process list (``ps``), a file's content is not."""
+    if value is not None and file is not None:
+        raise ValueError(f"give --{option} or --{option}-file, not both")
+    if file is None:
+        return value
+    path = file.expanduser()
+    try:
+        secret = path.read_text(encoding="utf-8").strip()
+    except OSError as err:
+        raise OSError(f"--{option}-file {path}: cannot read it ({err.strerror or err})") from None
+    if not secret:
+        raise ValueError(f"--{option}-file {path} is empty")
+    return secret
+
+
 # The VLM endpoint options of every command that captions (flags > config file > environment).
 VlmBaseUrl = Annotated[str | None, typer.Option(help="OpenAI-compatible endpoint (or OPENAI_BASE_URL).")]
 VlmModel = Annotated[str | None, typer.Option(help="VLM model name (or HANDVLA_VLM_MODEL).")]
-VlmApiKey = Annotated[str | None, typer.Option(help="API key (or OPENAI_API_KEY).")]
+VlmApiKey = Annotated[
+    str | None,
+    typer.Option(
+        help="API key. Visible to all users in the process list: prefer $OPENAI_API_KEY, "
+        "--vlm-api-key-file or api_key in --vlm-config."
+    ),
+]
+VlmApiKeyFile = Annotated[
+    Path | None, typer.Option(help="A file holding the API key (recommended over --vlm-api-key).")
+]
 VlmConfig = Annotated[Path | None, typer.Option(help="A JSON/YAML file with base_url, model, api_key.")]

@@ -8,7 +8,16 @@ from typing import Annotated
 
 import typer
 
-from handvla.cli.common import EXIT_INVALID, VlmApiKey, VlmBaseUrl, VlmConfig, VlmModel, clean_errors
+from handvla.cli.common import (
+    EXIT_INVALID,
+    VlmApiKey,
+    VlmApiKeyFile,
+    VlmBaseUrl,
+    VlmConfig,
+    VlmModel,
+    clean_errors,
+    secret_option,
+)
 
 EXAMPLE_CLIP_URL = "https://github.com/microsoft/VITRA/raw/main/data/examples/videos/03cc49c3-a7d1-445b-9a2a-545c4fae6843.mp4"
 
@@ -45,6 +54,7 @@ def process(
     vlm_base_url: VlmBaseUrl = None,
     vlm_model: VlmModel = None,
     vlm_api_key: VlmApiKey = None,
+    vlm_api_key_file: VlmApiKeyFile = None,
     vlm_config: VlmConfig = None,
 ) -> None:
     """Motion labeling -> segmentation -> captioning -> episodes, resumable; a manifest per video."""
@@ -56,7 +66,12 @@ def process(
     with clean_errors():
         check_clip_options(clip_seconds, overlap_seconds)
         vlm = resolve_vlm_settings(
-            {"base_url": vlm_base_url, "model": vlm_model, "api_key": vlm_api_key}, vlm_config
+            {
+                "base_url": vlm_base_url,
+                "model": vlm_model,
+                "api_key": secret_option(vlm_api_key, vlm_api_key_file, "vlm-api-key"),
+            },
+            vlm_config,
         )
         settings = ProcessSettings(
             intrinsics=None if intrinsics is None else str(intrinsics),

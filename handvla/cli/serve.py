@@ -10,7 +10,15 @@ from typing import Annotated
 
 import typer
 
-from handvla.cli.common import clean_errors
+from handvla.cli.common import clean_errors, secret_option
+from handvla.inference.limits import (
+    DEFAULT_IDLE_TIMEOUT_S,
+    DEFAULT_MAX_INFLIGHT_BYTES,
+    DEFAULT_MAX_MESSAGE_BYTES,
+)
+
+TOKEN_ENV = "HANDVLA_SERVE_TOKEN"
+MIB = 1 << 20
 
 
 def serve(
@@ -23,15 +31,31 @@ def serve(
         str | None,
         typer.Option(
             help="Require 'Authorization: Api-Key <token>' (what openpi clients send with api_key). "
-            "Default: $HANDVLA_SERVE_TOKEN if set, else none."
+            f"Visible to all users in the process list: prefer ${TOKEN_ENV} or --token-file. "
+            f"Default: ${TOKEN_ENV} if set, else none."
         ),
+    ] = None,
+    token_file: Annotated[
+        Path | None, typer.Option(help="A file holding the token (recommended over --token).")
     ] = None,
     robot_statistics: Annotated[
         Path | None, typer.Option(help="Robot (36-d XHand) statistics JSON, to accept robot states too.")
     ] = None,
     ddim_steps: Annotated[int, typer.Option(help="DDIM steps per sample.")] = 10,
     cfg_scale: Annotated[float, typer.Option(help="Classifier-free guidance scale (<= 1 disables).")] = 5.0,
-    max_message_mb: Annotated[float, typer.Option(help="Largest accepted request (MiB).")] = 16.0,
+    max_message_mb: Annotated[float, typer.Option(help="Largest accepted request (MiB).")] = (
+        DEFAULT_MAX_MESSAGE_BYTES / MIB
+    ),
+    max_inflight_mb: Annotated[
+        float,
+        typer.Option(
+            help="Memory budget of all requests being answered (MiB; each counts twice its size); "
+            "requests over it get a 'server busy' error."
+        ),
+    ] = DEFAULT_MAX_INFLIGHT_BYTES / MIB,
+    idle_timeout: Annotated[
+        float, typer.Option(help="Seconds without a request after which a client is disconnected.")
+    ] = DEFAULT_IDLE_TIMEOUT_S,
     workers: Annotated[int, typer.Option(help="Inference threads (requests beyond queue).")] = 1,
     max_connections: Annotated[
         int, typer.Option(help="Clients connected at once (one more is answered 503).")
@@ -49,8 +73,8 @@ def serve(
     from handvla.inference.server import PolicyServer, ServerConfig
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    token = token or os.environ.get("HANDVLA_SERVE_TOKEN") or None
     with clean_errors():
+        token = secret_option(token, token_file, "token") or os.environ.get(TOKEN_ENV) or None
         predictor = Predictor.from_pretrained(
             model, robot_statistics=robot_statistics, num_ddim_steps=ddim_steps, cfg_scale=cfg_scale
         )
@@ -58,9 +82,11 @@ def serve(
             host=host,
             port=port,
             token=token,
-            max_message_bytes=int(max_message_mb * (1 << 20)),
+            max_message_bytes=int(max_message_mb * MIB),
+            max_inflight_bytes=int(max_inflight_mb * MIB),
             workers=workers,
             max_connections=max_connections,
+            idle_timeout=idle_timeout,
             openpi_chunks=openpi_chunks,
         )
         server = PolicyServer(predictor, config)

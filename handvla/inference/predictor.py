@@ -27,9 +27,9 @@ from handvla.actions.layout import CHUNK, HAND_DIM, HUMAN_ACTION_DIM, HUMAN_STAT
 from handvla.actions.normalization import Statistics
 from handvla.actions.trajectory import HandTrajectory, integrate_chunks
 from handvla.actions.unified import pad_actions, pad_human_state
+from handvla.inference.limits import MAX_IMAGE_ASPECT, MAX_IMAGE_SIDE, MIN_IMAGE_SIDE
 
 MAX_SAMPLES = 64
-MAX_IMAGE_SIDE = 8192
 
 
 class InputError(ValueError):
@@ -57,15 +57,33 @@ def _array(x: Any, name: str) -> np.ndarray:
         raise InputError(f"{name} must be an array ({err})") from None
 
 
+def check_image_size(height: int, width: int) -> None:
+    """`InputError` unless both sides are within ``MIN_IMAGE_SIDE .. MAX_IMAGE_SIDE`` px and the
+    long side is at most ``MAX_IMAGE_ASPECT`` times the short one (`handvla.inference.limits`).
+    Called on the size alone, before the image is converted or resized, so an unusable image costs
+    nothing."""
+    short, long = min(height, width), max(height, width)
+    if short < MIN_IMAGE_SIDE or long > MAX_IMAGE_SIDE:
+        raise InputError(
+            f"image sides must be within {MIN_IMAGE_SIDE}..{MAX_IMAGE_SIDE} px, "
+            f"got {height} x {width} (H x W)"
+        )
+    if long > MAX_IMAGE_ASPECT * short:
+        raise InputError(
+            f"image aspect ratio must be at most {MAX_IMAGE_ASPECT:g}:1, got {height} x {width} (H x W)"
+        )
+
+
 def check_image(image: Any) -> np.ndarray | Image.Image:
-    """An RGB ``(H, W, 3)`` uint8 array or a PIL image, else `InputError`."""
+    """An RGB ``(H, W, 3)`` uint8 array or a PIL image within the size bounds of
+    `check_image_size`, else `InputError`."""
     if isinstance(image, Image.Image):
+        check_image_size(image.height, image.width)
         return image.convert("RGB")
     image = _array(image, "image")
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         raise InputError(f"image must be an (H, W, 3) uint8 RGB array, got {image.dtype} {list(image.shape)}")
-    if min(image.shape[:2]) < 1 or max(image.shape[:2]) > MAX_IMAGE_SIDE:
-        raise InputError(f"image sides must be within 1..{MAX_IMAGE_SIDE} px, got {list(image.shape[:2])}")
+    check_image_size(image.shape[0], image.shape[1])
     return image
 
 

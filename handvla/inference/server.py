@@ -2,8 +2,8 @@
 (``openpi_client.websocket_client_policy.WebsocketClientPolicy``) work unchanged.
 
 Protocol: on connect the server sends one binary frame, the metadata (msgpack dict: the server, the
-model, and every observation key with its shape and dtype). Then each binary frame from the client is
-an observation dict and gets one reply::
+model, every observation key with its shape and dtype, and the limits below). Then each binary frame
+from the client is an observation dict and gets one reply::
 
     {"image": (H, W, 3) uint8, "instruction": "Left hand: ... Right hand: ...",
      "state": float32 (122,) raw human state or (36,) raw XHand state, "state_mask": bool (2,),
@@ -20,10 +20,28 @@ A malformed request (bad msgpack, wrong keys, shapes, dtypes, units, oversized) 
 text frame ``"error: ..."`` and the connection stays open (openpi clients raise on any text frame).
 ``GET /healthz`` answers ``OK``. The server binds to 127.0.0.1 unless told otherwise; with a token,
 the websocket handshake must carry ``Authorization: Api-Key <token>`` (what openpi clients send).
-Inference runs in a worker thread pool (one worker by default: requests queue), so the event loop
-keeps serving other clients while the model runs. At most ``max_connections`` clients are connected
-at once; the handshake of one more is answered ``503 Service Unavailable`` (the health check is
-always answered).
+
+Bounds, so that no request can take the server's memory or time from the other clients (all in the
+metadata frame under ``limits``; the image bounds also under ``observation.image``):
+
+* Images: each side within ``MIN_IMAGE_SIDE .. MAX_IMAGE_SIDE`` px (16 .. 4096) and an aspect ratio
+  of at most ``MAX_IMAGE_ASPECT`` (8; `handvla.inference.limits`), checked by
+  `handvla.inference.predictor.check_image_size` right after decoding, before any resize (the model
+  scales the short side to 224 px, so a 1 x 8192 image would otherwise become a 224 x 1.8 M one).
+* Messages: at most ``max_message_bytes`` per request; decoding (`handvla.inference.wire.unpackb`,
+  bounded in containers, lengths and depth) runs in a thread, off the event loop.
+* Memory across clients: every request is charged twice its size (the frame and the arrays decoded
+  from it) from its arrival until its reply is sent; one that would take the total over
+  ``max_inflight_bytes`` is answered ``"error: server busy ..."`` at once. Each connection buffers at
+  most one more frame while its request is answered.
+* Time: a client from which no complete request arrives for ``idle_timeout`` seconds is disconnected
+  (close code 1000, reason ``idle timeout``), so idle clients free their slot (an openpi client that
+  pauses longer must reconnect). At most ``max_connections`` clients are connected at once; the
+  handshake of one more is answered ``503 Service Unavailable`` (the health check always is).
+
+Decoding and the input checks run in a small thread pool of their own and inference in a pool of
+``workers`` threads (one by default: requests queue), so the event loop keeps serving other clients
+and a bad request is answered without waiting for another client's inference.
 """
 
 from __future__ import annotations
@@ -45,7 +63,15 @@ from websockets.http11 import Request, Response
 
 import handvla
 from handvla.actions.layout import CHUNK, HUMAN_ACTION_DIM, HUMAN_STATE_DIM
-from handvla.inference.predictor import MAX_SAMPLES, InputError, Predictor
+from handvla.inference.limits import (
+    DEFAULT_IDLE_TIMEOUT_S,
+    DEFAULT_MAX_INFLIGHT_BYTES,
+    DEFAULT_MAX_MESSAGE_BYTES,
+    MAX_IMAGE_ASPECT,
+    MAX_IMAGE_SIDE,
+    MIN_IMAGE_SIDE,
+)
+from handvla.inference.predictor import MAX_SAMPLES, InputError, Predictor, check_image
 from handvla.inference.wire import WireError, packb, unpackb
 
 log = logging.getLogger(__name__)
@@ -53,30 +79,48 @@ log = logging.getLogger(__name__)
 PROTOCOL = "openpi-websocket-msgpack-numpy"
 REQUIRED_KEYS = ("image", "instruction", "state", "state_mask", "fov")
 OPTIONAL_KEYS = ("action_mask", "samples", "seed")
-DEFAULT_MAX_MESSAGE_BYTES = 16 << 20
+DECODE_WORKERS = 2
 
 
 @dataclass
 class ServerConfig:
     """``max_message_bytes``: larger requests get an error reply (the connection stays open);
     frames above ``4 x`` that close the connection (websocket 1009) so memory stays bounded.
+    ``max_inflight_bytes``: the memory budget of all requests being answered (see the module doc);
+    at least twice ``max_message_bytes``, so that one request of the largest size fits.
     ``max_connections``: clients connected at once (each holds up to one request in memory).
+    ``idle_timeout``: seconds without a request after which a client is disconnected.
     ``openpi_chunks``: reply ``actions`` ``(16, D)`` (one sample) instead of ``(K, 16, D)``."""
 
     host: str = "127.0.0.1"
     port: int = 8000
     token: str | None = None
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
+    max_inflight_bytes: int = DEFAULT_MAX_INFLIGHT_BYTES
     workers: int = 1
     max_connections: int = 64
+    idle_timeout: float = DEFAULT_IDLE_TIMEOUT_S
     openpi_chunks: bool = False
+
+    def __post_init__(self) -> None:
+        if self.max_message_bytes < 1 or self.max_inflight_bytes < 2 * self.max_message_bytes:
+            raise ValueError(
+                f"max_inflight_bytes ({self.max_inflight_bytes}) must be at least twice max_message_bytes "
+                f"({self.max_message_bytes}) > 0"
+            )
+        if self.idle_timeout <= 0 or self.workers < 1 or self.max_connections < 1:
+            raise ValueError("idle_timeout must be > 0, workers and max_connections >= 1")
 
 
 def observation_spec(predictor: Predictor) -> dict[str, Any]:
     """Every observation key with its shape and dtype (``-1``: any size)."""
     dims = predictor.state_dims
     return {
-        "image": {"shape": [-1, -1, 3], "dtype": "uint8", "required": True, "doc": "RGB image"},
+        "image": {
+            "shape": [-1, -1, 3], "dtype": "uint8", "required": True, "min_side": MIN_IMAGE_SIDE,
+            "max_side": MAX_IMAGE_SIDE, "max_aspect": MAX_IMAGE_ASPECT,
+            "doc": f"RGB image, sides {MIN_IMAGE_SIDE}..{MAX_IMAGE_SIDE} px, aspect <= {MAX_IMAGE_ASPECT:g}",
+        },
         "instruction": {
             "shape": [], "dtype": "str", "required": True, "doc": "'Left hand: ... Right hand: ...'",
         },
@@ -98,9 +142,10 @@ def observation_spec(predictor: Predictor) -> dict[str, Any]:
     }  # fmt: skip
 
 
-def server_metadata(predictor: Predictor, openpi_chunks: bool = False) -> dict[str, Any]:
+def server_metadata(predictor: Predictor, config: ServerConfig) -> dict[str, Any]:
+    """The metadata frame sent on connect: model, observation spec, reply layout and the server's limits."""
     dims = {"human": HUMAN_ACTION_DIM, "robot": predictor.embodiment.dim}
-    if openpi_chunks:
+    if config.openpi_chunks:
         actions_shape, doc = [CHUNK, -1], "one un-normalised chunk (16, D), as openpi policies reply"
     else:
         actions_shape, doc = [-1, CHUNK, -1], "un-normalised chunks (samples, 16, D)"
@@ -119,6 +164,13 @@ def server_metadata(predictor: Predictor, openpi_chunks: bool = False) -> dict[s
         },
         "num_ddim_steps": predictor.num_ddim_steps,
         "cfg_scale": predictor.cfg_scale,
+        "limits": {
+            "max_message_bytes": config.max_message_bytes,
+            "max_inflight_bytes": config.max_inflight_bytes,
+            "idle_timeout_s": config.idle_timeout,
+            "max_connections": config.max_connections,
+            "image": {"min_side": MIN_IMAGE_SIDE, "max_side": MAX_IMAGE_SIDE, "max_aspect": MAX_IMAGE_ASPECT},
+        },
     }
 
 
@@ -149,10 +201,13 @@ class PolicyServer:
     def __init__(self, predictor: Predictor, config: ServerConfig | None = None):
         self.predictor = predictor
         self.config = config or ServerConfig()
-        self.metadata = server_metadata(predictor, self.config.openpi_chunks)
+        self.metadata = server_metadata(predictor, self.config)
         self._packed_metadata = packb(self.metadata)
         self._executor = concurrent.futures.ThreadPoolExecutor(
             max_workers=self.config.workers, thread_name_prefix="handvla-infer"
+        )
+        self._decoder = concurrent.futures.ThreadPoolExecutor(
+            max_workers=DECODE_WORKERS, thread_name_prefix="handvla-decode"
         )
         self._server: Server | None = None
         self._thread: threading.Thread | None = None
@@ -162,6 +217,7 @@ class PolicyServer:
         self.requests = 0
         self.errors = 0
         self.connections = 0
+        self.inflight_bytes = 0  # charged by the requests being answered (event-loop thread only)
 
     # -- HTTP side: health check and authentication -------------------------------------------
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
@@ -180,6 +236,13 @@ class PolicyServer:
         return None
 
     # -- websocket side -----------------------------------------------------------------------
+    @staticmethod
+    def _decode(message: bytes) -> dict[str, Any]:
+        """The observation of a frame, its keys and image size checked (in the decode pool)."""
+        observation = check_keys(unpackb(message))
+        check_image(observation["image"])
+        return observation
+
     def _infer(self, observation: dict[str, Any]) -> tuple[np.ndarray, float]:
         if self.config.openpi_chunks and observation.get("samples", 1) != 1:
             raise InputError("this server replies one chunk (--openpi-chunks): samples must be 1")
@@ -189,50 +252,66 @@ class PolicyServer:
             actions = actions[0]
         return np.ascontiguousarray(actions, dtype=np.float32), (time.monotonic() - start) * 1000.0
 
-    async def _reply_error(self, ws: ServerConnection, message: str) -> None:
+    def _error(self, message: str) -> str:
         self.errors += 1
-        await ws.send(f"error: {message}")
+        return f"error: {message}"
+
+    async def _answer(self, message: bytes | str, prev_total_ms: float | None) -> bytes | str:
+        """The reply frame to one request: the packed actions, or an ``"error: ..."`` text."""
+        if isinstance(message, str):
+            return self._error("send observations as binary msgpack frames, not text")
+        size = len(message)
+        if size > self.config.max_message_bytes:
+            return self._error(
+                f"message of {size} bytes exceeds the limit of {self.config.max_message_bytes}"
+            )
+        charge = 2 * size
+        if self.inflight_bytes + charge > self.config.max_inflight_bytes:
+            return self._error(
+                f"server busy: {self.inflight_bytes} bytes of requests in flight, this one needs {charge} "
+                f"(limit {self.config.max_inflight_bytes}); retry later"
+            )
+        loop = asyncio.get_running_loop()
+        self.inflight_bytes += charge
+        try:
+            observation = await loop.run_in_executor(self._decoder, self._decode, message)
+            actions, infer_ms = await loop.run_in_executor(self._executor, self._infer, observation)
+        except (WireError, InputError) as err:
+            return self._error(str(err))
+        except ValueError as err:  # raised by the model on inputs it cannot take
+            return self._error(f"{type(err).__name__}: {err}")
+        except Exception as err:
+            log.exception("inference failed")
+            return self._error(f"internal error: {type(err).__name__}: {err}")
+        finally:
+            self.inflight_bytes -= charge
+        server_timing = {"infer_ms": infer_ms}
+        if prev_total_ms is not None:
+            server_timing["prev_total_ms"] = prev_total_ms
+        reply = {"actions": actions, "policy_timing": {"infer_ms": infer_ms}, "server_timing": server_timing}
+        return packb(reply)
+
+    async def _next_message(self, ws: ServerConnection) -> bytes | str | None:
+        """The next frame, or None after closing a connection idle for ``idle_timeout`` seconds."""
+        try:
+            return await asyncio.wait_for(ws.recv(), self.config.idle_timeout)
+        except TimeoutError:
+            log.info("closing a connection idle for %g s", self.config.idle_timeout)
+            await ws.close(reason="idle timeout")
+            return None
 
     async def _handler(self, ws: ServerConnection) -> None:
-        loop = asyncio.get_running_loop()
         prev_total_ms: float | None = None
         self.connections += 1
         try:
             await ws.send(self._packed_metadata)
-            async for message in ws:
+            while (message := await self._next_message(ws)) is not None:
                 start = time.monotonic()
                 self.requests += 1
-                if isinstance(message, str):
-                    await self._reply_error(ws, "send observations as binary msgpack frames, not text")
-                    continue
-                if len(message) > self.config.max_message_bytes:
-                    await self._reply_error(
-                        ws,
-                        f"message of {len(message)} bytes exceeds the limit of "
-                        f"{self.config.max_message_bytes}",
-                    )
-                    continue
-                try:
-                    observation = check_keys(unpackb(message))
-                    actions, infer_ms = await loop.run_in_executor(self._executor, self._infer, observation)
-                except (WireError, InputError) as err:
-                    await self._reply_error(ws, str(err))
-                    continue
-                except ValueError as err:  # raised by the model on inputs it cannot take
-                    await self._reply_error(ws, f"{type(err).__name__}: {err}")
-                    continue
-                except Exception as err:
-                    log.exception("inference failed")
-                    await self._reply_error(ws, f"internal error: {type(err).__name__}: {err}")
-                    continue
-                timing = {"infer_ms": infer_ms}
-                server_timing = {"infer_ms": infer_ms}
-                if prev_total_ms is not None:
-                    server_timing["prev_total_ms"] = prev_total_ms
-                await ws.send(
-                    packb({"actions": actions, "policy_timing": timing, "server_timing": server_timing})
-                )
-                prev_total_ms = (time.monotonic() - start) * 1000.0
+                reply = await self._answer(message, prev_total_ms)
+                await ws.send(reply)
+                if isinstance(reply, bytes):
+                    prev_total_ms = (time.monotonic() - start) * 1000.0
         except ConnectionClosed:
             pass
         finally:
@@ -246,6 +325,7 @@ class PolicyServer:
             process_request=self._process_request,
             compression=None,
             max_size=4 * self.config.max_message_bytes,
+            max_queue=1,  # at most one frame waits while a request is answered
         )
         self.port = server.sockets[0].getsockname()[1] if server.sockets else self.config.port
         return server
@@ -280,6 +360,7 @@ class PolicyServer:
         if self._thread is not None:
             self._thread.join(timeout=10)
         self._executor.shutdown(wait=False, cancel_futures=True)
+        self._decoder.shutdown(wait=False, cancel_futures=True)
 
     def __enter__(self) -> PolicyServer:
         return self.start()

@@ -11,6 +11,9 @@ from the (EXIF-transposed) image by the CPU hand backend,
 ``beta`` zeros), with the given FoV or its default of 60°; no hand found is an `InputError`.
 FoV: given, else the state file's ``fov_x`` (for an estimated state: the FoV it used), else
 `DEFAULT_FOV_X_DEG` (60°); ``fov_y`` follows the image aspect as the official computes it.
+
+The image must fit the bounds the policy server enforces (`handvla.inference.predictor.check_image_size`:
+sides 16 .. 4096 px, aspect ratio <= 8), checked right after reading it, before any work on it.
 """
 
 from __future__ import annotations
@@ -27,7 +30,13 @@ from PIL import Image
 from handvla.actions.instruction import IDLE, is_idle, parse_instruction
 from handvla.actions.layout import SIDES
 from handvla.geometry import intrinsics_from_fov, matrix_to_euler_xyz
-from handvla.inference.predictor import HumanPrediction, InputError, Predictor, check_instruction
+from handvla.inference.predictor import (
+    HumanPrediction,
+    InputError,
+    Predictor,
+    check_image_size,
+    check_instruction,
+)
 from handvla.inference.state_file import (
     DEFAULT_FOV_X_DEG,
     HandStateFile,
@@ -136,6 +145,7 @@ def prepare_single_image(
     check_instruction(instruction)
     image_path = Path(image_path)
     image, raw_size = load_image(image_path)
+    check_image_size(image.height, image.width)  # before the hand estimate and the resizes
     if state_path is not None and state_from_estimate:
         raise InputError("give either a state file or --state-from-image, not both")
     if state_from_estimate:

@@ -4,6 +4,13 @@ An array is the map ``{b"__ndarray__": True, b"data": raw bytes, b"dtype": dtype
 and a numpy scalar ``{b"__npgeneric__": True, b"data": value, b"dtype": dtype.str}`` (keys are
 msgpack binaries). Object, void and complex dtypes are refused both ways, so decoding never runs
 code; decoding also checks that the byte count matches the shape and bounds the element count.
+
+Decoding is bounded in what it builds, not only in the bytes it reads: a 1-byte msgpack map decodes to
+a ~64-byte Python dict, so 16 MiB of empty maps would become a gigabyte of dicts. Hence at most
+``MAX_CONTAINERS`` maps and arrays per message (counted as they are built, so decoding stops at the
+first one over), each with at most ``MAX_MAP_LEN`` / ``MAX_ARRAY_LEN`` entries (checked by msgpack on
+the header, before it allocates), nested at most ``MAX_DEPTH`` deep, strings of at most
+``MAX_STR_BYTES``. An observation or a reply uses a few dozen containers, 3 levels deep.
 """
 
 from __future__ import annotations
@@ -15,6 +22,11 @@ import msgpack
 import numpy as np
 
 MAX_ELEMENTS = 1 << 28
+MAX_CONTAINERS = 1024
+MAX_MAP_LEN = 64
+MAX_ARRAY_LEN = 1024
+MAX_DEPTH = 8
+MAX_STR_BYTES = 64 << 10
 _REFUSED_KINDS = ("O", "V", "c")
 
 
@@ -74,11 +86,56 @@ def packb(obj: Any) -> bytes:
     return msgpack.packb(obj, default=_encode)
 
 
+class _ContainerBudget:
+    """msgpack hooks that count the maps and arrays decoded so far and stop at ``MAX_CONTAINERS``."""
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def _spend(self) -> None:
+        self.count += 1
+        if self.count > MAX_CONTAINERS:
+            raise WireError(f"message has more than {MAX_CONTAINERS} maps and arrays")
+
+    def map(self, obj: dict) -> Any:
+        self._spend()
+        return _decode(obj)
+
+    def list(self, obj: list) -> list:
+        self._spend()
+        return obj
+
+
+def _check_depth(obj: Any) -> None:
+    """`WireError` when lists / dicts nest deeper than ``MAX_DEPTH`` (decoded arrays are leaves)."""
+    stack = [(obj, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, (dict, list)):
+            if depth > MAX_DEPTH:
+                raise WireError(f"message nests deeper than {MAX_DEPTH} levels")
+            children = item.values() if isinstance(item, dict) else item
+            stack.extend((child, depth + 1) for child in children)
+
+
 def unpackb(data: bytes) -> Any:
-    """Decode; `WireError` for anything that is not valid msgpack-numpy."""
+    """Decode within the bounds of the module doc; `WireError` for anything that is not valid
+    msgpack-numpy or exceeds them."""
+    budget = _ContainerBudget()
     try:
-        return msgpack.unpackb(data, object_hook=_decode, strict_map_key=False)
+        obj = msgpack.unpackb(
+            data,
+            object_hook=budget.map,
+            list_hook=budget.list,
+            strict_map_key=False,
+            max_map_len=MAX_MAP_LEN,
+            max_array_len=MAX_ARRAY_LEN,
+            max_str_len=MAX_STR_BYTES,
+            max_ext_len=0,
+        )
     except WireError:
         raise
-    except Exception as err:  # malformed msgpack of any kind
+    except Exception as err:  # malformed msgpack of any kind, or a length over the limits
         raise WireError(f"not a msgpack message ({type(err).__name__}: {err})") from None
+    _check_depth(obj)
+    return obj

@@ -213,6 +213,18 @@ def test_mano_meshes_in_the_pictures(tiny_model_dir, image_path, tmp_path, monke
     assert np.array_equal(np.asarray(Image.open(tmp_path / "env" / "trajectories.png")), mesh)
 
 
+@pytest.mark.parametrize(
+    ("size", "match"), [((8192, 1), "sides must be within"), ((400, 20), "aspect ratio")]
+)
+def test_unusable_image_sizes_are_refused_before_any_work(tiny_model_dir, tmp_path, size, match):
+    path = tmp_path / "thin.png"
+    Image.new("RGB", size).save(path)
+    state = _state_file(tmp_path / "state.npy")
+    r = _run(tiny_model_dir, path, tmp_path / "o", "--instruction", INSTR, "--state", str(state))
+    assert r.exit_code == 2 and match in r.output, r.output
+    assert not (tmp_path / "o").exists()
+
+
 def test_a_task_for_a_hand_without_state_is_refused(tiny_model_dir, image_path, tmp_path):
     """The state holds the left hand only, the instruction gives the right hand a task: refused (it
     would otherwise predict the left hand for a right-hand task), naming the hand and the state file."""

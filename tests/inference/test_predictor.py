@@ -1,9 +1,11 @@
 import numpy as np
 import pytest
+from PIL import Image
 
 from handvla.actions.embodiments import XHAND
 from handvla.actions.normalization import Statistics
-from handvla.inference.predictor import InputError, Predictor
+from handvla.inference.limits import MAX_IMAGE_ASPECT, MAX_IMAGE_SIDE, MIN_IMAGE_SIDE
+from handvla.inference.predictor import InputError, Predictor, check_image, check_image_size
 
 INSTR = "Left hand: None. Right hand: Pick up the cup."
 IMAGE = np.zeros((48, 64, 3), dtype=np.uint8)
@@ -137,3 +139,31 @@ def test_tiny_model_end_to_end(tiny_predictor):
     assert a.actions.shape == (2, 16, 102) and np.isfinite(a.actions).all()
     np.testing.assert_array_equal(a.actions, b.actions)
     assert a.trajectories["right"].rot.shape == (2, 17, 3, 3)
+
+
+@pytest.mark.parametrize(
+    ("shape", "match"),
+    [
+        ((1, 8192, 3), "sides must be within"),  # would be resized to 224 x 1.8 M px
+        ((1, 4000, 3), "sides must be within"),
+        ((15, 100, 3), "sides must be within"),
+        ((4097, 600, 3), "sides must be within"),
+        ((20, 200, 3), "aspect ratio"),
+        ((2000, 200, 3), "aspect ratio"),
+    ],
+)
+def test_image_bounds_are_checked_before_the_model(shape, match):
+    model = FakeModel()
+    pred = Predictor(model, _stats("human", np.random.default_rng(2)))
+    image = np.broadcast_to(np.zeros(1, np.uint8), shape)  # no memory for the large ones
+    with pytest.raises(InputError, match=match):
+        pred.predict_human(image, INSTR, np.zeros(122, np.float32), [False, True], fov=FOV)
+    with pytest.raises(InputError, match=match):  # PIL images too
+        check_image(Image.new("RGB", (shape[1], shape[0])))
+    assert model.calls == []
+
+
+def test_image_bounds_accept_the_limits():
+    for h, w in [(MIN_IMAGE_SIDE, int(MIN_IMAGE_SIDE * MAX_IMAGE_ASPECT)), (MAX_IMAGE_SIDE, MAX_IMAGE_SIDE)]:
+        check_image_size(h, w)
+        check_image_size(w, h)

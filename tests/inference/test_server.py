@@ -1,4 +1,7 @@
 import concurrent.futures
+import contextlib
+import re
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -6,10 +9,12 @@ import urllib.request
 import msgpack
 import numpy as np
 import pytest
-from websockets.exceptions import InvalidStatus
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.sync.client import connect
 
 from handvla.actions.normalization import Statistics
 from handvla.inference.client import PolicyClient, PolicyServerError
+from handvla.inference.limits import MAX_IMAGE_ASPECT, MAX_IMAGE_SIDE, MIN_IMAGE_SIDE
 from handvla.inference.predictor import Predictor
 from handvla.inference.server import PolicyServer, ServerConfig
 from handvla.inference.wire import packb
@@ -161,3 +166,107 @@ def test_openpi_chunks_reply_one_chunk(tiny_model_dir):
 
 def test_binds_to_localhost_by_default():
     assert ServerConfig().host == "127.0.0.1"
+
+
+def _open(srv):
+    return PolicyClient("127.0.0.1", srv.port)
+
+
+def test_metadata_advertises_the_limits(server):
+    with _client(server) as client:
+        meta = client.get_server_metadata()
+    bounds = {"min_side": MIN_IMAGE_SIDE, "max_side": MAX_IMAGE_SIDE, "max_aspect": MAX_IMAGE_ASPECT}
+    assert meta["limits"]["image"] == bounds
+    assert {k: meta["observation"]["image"][k] for k in bounds} == bounds
+    assert meta["limits"]["max_message_bytes"] == 1 << 20
+    assert meta["limits"]["idle_timeout_s"] == server.config.idle_timeout
+
+
+@pytest.mark.parametrize(
+    ("image", "match"),
+    [
+        (np.zeros((1, 8192, 3), np.uint8), "image sides must be within 16..4096"),
+        (np.zeros((4000, 1, 3), np.uint8), "image sides must be within 16..4096"),
+        (np.zeros((20, 1000, 3), np.uint8), "aspect ratio must be at most 8"),
+    ],
+)
+def test_unusable_images_get_an_error_before_any_resize(server, image, match):
+    with _client(server) as client:
+        with pytest.raises(PolicyServerError, match=match):
+            client.infer(_obs(image=image))
+        assert client.infer(_obs())["actions"].shape == (1, 16, 102)
+
+
+@pytest.mark.parametrize(
+    ("payload", "match"),
+    [
+        (b"\xdc\xff\xff" + b"\x80" * 0xFFFF, "max_array_len"),  # 64 K empty maps in one array
+        (msgpack.packb({str(k): [{}] * 500 for k in range(50)}), "more than 1024 maps"),
+        (msgpack.packb({"image": [{}] * 1000, "state": [[]] * 1000}), "more than 1024 maps and arrays"),
+        (msgpack.packb({"image": [[[[[[[[[[0]]]]]]]]]]}), "nests deeper"),
+    ],
+)
+def test_msgpack_bombs_get_an_error(server, payload, match):
+    with _client(server) as client:
+        reply = client.send_raw(payload)
+        assert isinstance(reply, str) and re.search(match, reply), reply
+        assert client.infer(_obs())["actions"].shape == (1, 16, 102)
+
+
+def test_oversize_message_gets_an_error(server):
+    with _client(server) as client:
+        reply = client.send_raw(packb(_obs(image=np.zeros((700, 700, 3), np.uint8))))
+        assert reply.startswith("error: message of") and "exceeds the limit of 1048576" in reply
+        assert client.infer(_obs())["actions"].shape == (1, 16, 102)
+
+
+def test_requests_over_the_memory_budget_are_refused(tiny_model_dir):
+    predictor = Predictor.from_pretrained(tiny_model_dir, num_ddim_steps=2)
+    release = threading.Event()
+    predict = predictor.predict
+
+    def held_predict(observation):
+        release.wait(30)
+        return predict(observation)
+
+    predictor.predict = held_predict
+    config = ServerConfig(port=0, max_message_bytes=1 << 20, max_inflight_bytes=2 << 20)
+    big = _obs(image=np.zeros((500, 600, 3), np.uint8))  # 0.9 MB: charged 1.8 of the 2 MiB
+    with PolicyServer(predictor, config) as srv, concurrent.futures.ThreadPoolExecutor(1) as pool:
+        with _open(srv) as first, _open(srv) as second:
+            held = pool.submit(first.infer, big)
+            for _ in range(200):  # until the first request is in flight
+                if srv.inflight_bytes:
+                    break
+                time.sleep(0.05)
+            reply = second.send_raw(packb(big))
+            assert reply.startswith("error: server busy") and "limit 2097152" in reply
+            release.set()
+            assert held.result(30)["actions"].shape == (1, 16, 102)
+            assert second.infer(big)["actions"].shape == (1, 16, 102)
+        assert srv.inflight_bytes == 0
+
+
+def test_config_refuses_a_budget_below_one_message():
+    with pytest.raises(ValueError, match="at least twice"):
+        ServerConfig(max_message_bytes=16 << 20, max_inflight_bytes=16 << 20)
+
+
+def test_idle_clients_are_disconnected_and_free_their_slot(tiny_model_dir):
+    predictor = Predictor.from_pretrained(tiny_model_dir, num_ddim_steps=2)
+    with PolicyServer(predictor, ServerConfig(port=0, max_connections=2, idle_timeout=0.5)) as srv:
+        with contextlib.ExitStack() as stack:
+            idle = [stack.enter_context(connect(f"ws://127.0.0.1:{srv.port}")) for _ in range(2)]
+            with pytest.raises(InvalidStatus):  # both slots taken
+                _open(srv)
+            for ws in idle:
+                ws.recv(timeout=30)  # the metadata frame
+                with pytest.raises(ConnectionClosed) as closed:  # then nothing sent: closed
+                    ws.recv(timeout=30)
+                assert closed.value.rcvd.reason == "idle timeout"
+        for _ in range(100):  # the server sees its own closes a moment later
+            if srv.connections == 0:
+                break
+            time.sleep(0.05)
+        with _open(srv) as fresh:
+            assert fresh.infer(_obs())["actions"].shape == (1, 16, 102)  # busy clients are not idle

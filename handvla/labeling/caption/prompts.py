@@ -2,6 +2,10 @@
 
 Two requests per segment: the instruction (8 overlay frames + the hand's name; ``N/A`` when the hand
 does no meaningful manipulation), then 5 rephrasings of it (text only).
+
+An instruction or rephrasing longer than ``MAX_CAPTION_CHARS`` is refused (`CaptionTooLongError`):
+the prompt asks for one short imperative sentence, so a longer answer is a model gone astray (or a
+hostile endpoint), not a caption, and it would otherwise be written into every episode of the segment.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from typing import Any
 from handvla.labeling.caption.client import image_part, text_part
 
 NUM_REPHRASINGS = 5
+MAX_CAPTION_CHARS = 300
 
 SYSTEM_PROMPT = (
     "You annotate egocentric videos of people using their hands, to teach robots. You write short, "
@@ -47,6 +52,18 @@ Answer with a JSON list of {count} strings and nothing else."""
 _NA = {"n/a", "na", "n.a", "none", "no action", "no meaningful manipulation"}
 _LIST_ITEM = re.compile(r"^\s*(?:[-*•·]|\(?\d{1,2}[.):]|\d{1,2}\s*-)\s*(.+?)\s*$")
 _PREFIX = re.compile(r"^(?:instruction|answer|caption|action)\s*:\s*", re.IGNORECASE)
+
+
+class CaptionTooLongError(ValueError):
+    """An instruction or rephrasing over ``MAX_CAPTION_CHARS`` characters (the segment fails)."""
+
+
+def _check_length(text: str, what: str) -> str:
+    if len(text) > MAX_CAPTION_CHARS:
+        raise CaptionTooLongError(
+            f"{what} of {len(text)} characters exceeds the limit of {MAX_CAPTION_CHARS}: {text[:80]!r}..."
+        )
+    return text
 
 
 def instruction_messages(images: list[bytes], side: str) -> list[dict[str, Any]]:
@@ -92,7 +109,8 @@ def is_na(text: str) -> bool:
 
 
 def parse_instruction(reply: str) -> str | None:
-    """The instruction of a reply, None for ``N/A`` (raises ValueError on an empty reply)."""
+    """The instruction of a reply, None for ``N/A`` (raises ValueError on an empty reply,
+    `CaptionTooLongError` on one over ``MAX_CAPTION_CHARS``)."""
     lines = [_clean(line) for line in _strip_fences(reply).splitlines()]
     lines = [line for line in lines if line]
     if not lines:
@@ -100,13 +118,14 @@ def parse_instruction(reply: str) -> str | None:
     first = lines[0]
     if is_na(first):
         return None
-    return first
+    return _check_length(first, "instruction")
 
 
 def parse_rephrasings(reply: str, count: int = NUM_REPHRASINGS) -> list[str]:
     """Up to ``count`` distinct rephrasings of a reply: a JSON list (possibly in a code fence or
     inside other text, or under a key of a JSON object), else numbered / bulleted lines, else
-    non-empty lines (raises ValueError when none is found)."""
+    non-empty lines (raises ValueError when none is found, `CaptionTooLongError` when one is over
+    ``MAX_CAPTION_CHARS``)."""
     text = _strip_fences(reply)
     items: list[str] | None = None
     for candidate in (text, text[text.find("[") : text.rfind("]") + 1] if "[" in text else ""):
@@ -133,4 +152,4 @@ def parse_rephrasings(reply: str, count: int = NUM_REPHRASINGS) -> list[str]:
             out.append(item)
     if not out:
         raise ValueError(f"no rephrasings in the reply {reply[:200]!r}")
-    return out[:count]
+    return [_check_length(item, "rephrasing") for item in out[:count]]

@@ -1,0 +1,15 @@
+"""The bounds of what the policy server (`handvla.inference.server`) and ``handvla predict`` accept,
+in one light module so that the CLI can show them as defaults without importing the model stack.
+
+Images: the model resizes the short side to 224 px keeping the aspect, so a thin image (1 x 8192)
+would be blown up to a long side of 1.8 M px; within these bounds the resized image is at most
+224 x 1792 px and the input at most 4096 x 4096 px (48 MiB as uint8 RGB).
+"""
+
+MAX_IMAGE_SIDE = 4096  # px, either side
+MIN_IMAGE_SIDE = 16  # px, either side
+MAX_IMAGE_ASPECT = 8.0  # long side / short side
+
+DEFAULT_MAX_MESSAGE_BYTES = 16 << 20  # one request
+DEFAULT_MAX_INFLIGHT_BYTES = 256 << 20  # all requests being answered, each charged twice its size
+DEFAULT_IDLE_TIMEOUT_S = 300.0  # seconds without a request before a client is disconnected
