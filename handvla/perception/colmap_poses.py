@@ -24,25 +24,32 @@ extracting, 4.2 s matching and 7.4 s mapping on the example (31.8 + 6.0 + 15.2 s
 * **Mapper:** ``MAPPER_OPTIONS`` (global BA at 1.5x growth, capped BA iterations): with all 25 example
   frames mapping went from 5.5 s to 2.6 s with the same rotations (0.06°) and a focal within 0.3 px.
   ``multiple_models`` stays on (off saved 1.3 s on the kitchen, but a later, larger model would be
-  lost). Reproducible: fixed seeds (``random_seed = 0``), deterministic verification and one mapping
-  thread (``num_threads``): with two, 1 of 8 runs under CPU contention gave the example a focal of
-  219.81 px instead of 219.90 from identical tracks, and one thread costs no measurable time (COLMAP's
-  BA runs single-threaded below 50,000 residuals anyway).
-* **Camera:** one shared camera; ``SIMPLE_PINHOLE`` with the focal self-calibrated (principal point
-  fixed at the image centre) when no K is given, else ``PINHOLE`` with K held fixed.
-* **Failures:** the largest model is used; when no model is found, `SfMError` is raised.
+  lost). Fixed seeds (``random_seed = 0``), deterministic verification and one thread for mapping
+  and bundle adjustment (``num_threads``).
+* **Camera:** one shared camera with the principal point fixed at the image centre. Given a K, it is
+  held fixed (``PINHOLE``). Without one, the focal is first self-calibrated from the verified pairs'
+  fundamental matrices (`handvla.perception.focal_selfcal`), held fixed while the mapper chooses its
+  initial pair and registers images, then refined by one global bundle adjustment of the final model
+  (``SIMPLE_PINHOLE``); when the pairs do not determine it, COLMAP self-calibrates from a wide guess
+  as its mapping goes (``info["focal_pairs"]`` is absent then).
+* **Reproducible across machines:** when the mapper refines the focal from the start, its discrete
+  choices (initial pair, registration order, which frames form the largest model) flip on
+  perturbations of the tracks far below a pixel, the size of what other BLAS / SIMD kernels or library
+  builds change, and a flip moves the whole reconstruction to another focal. With the focal from the
+  pairs, a smooth function of the tracks, those choices hold, and the final refinement is a local step.
+  PnP frames whose rotation the tracks do not determine are refused (`track_registration`). The
+  tolerance is tested in ``tests/labeling/test_motion_reproducible.py``.
+* **Failures:** the largest model is used; when no model is found, or the refined focal leaves the
+  searched range, `SfMError` is raised.
 * **Frame:** world = the first registered camera (up to the SfM's arbitrary scale; `CameraPoses.metric`
   False until `handvla.perception.scale` sets the scale).
-
-Result on the example (`benchmarks/motion_accuracy.py`, SIFT pipeline on the same tree in brackets):
-focal 219.90 px against 218.32 (220.36), per-pair rotation error 0.056° median (0.059°), path -8.5 %
-(-9.4 %), right wrist 2.96 cm (2.94 cm); the focal is identical run to run; poses 1.5-2.3 s (16-53 s).
 """
 
 from __future__ import annotations
 
 import tempfile
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -50,6 +57,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from handvla.geometry import invert_se3
+from handvla.perception.focal_selfcal import FOCAL_RANGE, focal_from_fundamentals
 from handvla.perception.klt_tracks import FeatureTracks, select_keyframes, track_features
 from handvla.perception.protocols import CameraPoses
 from handvla.perception.track_registration import register_frame, triangulate_tracks
@@ -140,16 +148,23 @@ class ColmapPoses:
             keys = select_keyframes(tracks, w)
         else:
             keys = keyframe_indices(len(frames), self.stride)
+        pairs = verified_pairs(tracks, keys, self.overlap)
+        calibrate = K is None
+        selfcal = None
+        if calibrate:
+            fundamentals = np.array([p.F for p in pairs]).reshape(-1, 3, 3)
+            selfcal = focal_from_fundamentals(fundamentals, (w / 2 - 0.5, h / 2 - 0.5), w)
         with tempfile.TemporaryDirectory(dir=self.workdir) as tmp:
             root = Path(tmp)
             img_dir, out_dir = root / "images", root / "sparse"
             img_dir.mkdir()
             out_dir.mkdir()
             db_path = root / "db.db"
-            self._write_database(pycolmap, db_path, img_dir, tracks, keys, (h, w), K)
+            camera = _camera_spec(K, None if selfcal is None else selfcal.focal, (h, w))
+            _write_database(pycolmap, db_path, img_dir, tracks, keys, pairs, camera, (h, w))
             options = pycolmap.IncrementalPipelineOptions()
             options.num_threads = self.num_threads
-            options.ba_refine_focal_length = K is None
+            options.ba_refine_focal_length = calibrate and selfcal is None
             options.ba_refine_principal_point = False
             options.ba_refine_extra_params = False
             options.extract_colors = False
@@ -160,62 +175,117 @@ class ColmapPoses:
         if not models:
             raise SfMError(f"COLMAP found no reconstruction in {len(keys)} keyframes")
         rec = max(models.values(), key=lambda r: r.num_reg_images())
-        poses = _poses_from(rec, tracks, K, self.min_pnp_points, (h, w))
+        focal = None
+        if calibrate:
+            if selfcal is not None:
+                _refine_focal(pycolmap, rec, self.num_threads)
+            focal = float(next(iter(rec.cameras.values())).params[0])
+            if selfcal is not None and not (FOCAL_RANGE[0] * w <= focal <= FOCAL_RANGE[1] * w):
+                raise SfMError(f"the bundle adjustment sent the focal to {focal:.1f} px")
+            K = np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1.0]])
+        poses = _poses_from(rec, tracks, K, focal, self.min_pnp_points)
         poses.info.update(
-            models=float(len(models)), keyframes=float(len(keys)), tracks=float(tracks.num_tracks)
+            models=float(len(models)),
+            keyframes=float(len(keys)),
+            tracks=float(tracks.num_tracks),
+            verified_pairs=float(len(pairs)),
         )
+        if selfcal is not None:
+            poses.info.update(focal_pairs=selfcal.focal, focal_pairs_rise=selfcal.rise)
         return poses
 
-    def _write_database(self, pycolmap, db_path, img_dir, tracks: FeatureTracks, keys, size, K) -> None:
-        h, w = size
-        names = [f"{t:06d}.png" for t in keys]
-        blank = np.zeros((h, w), np.uint8)  # COLMAP reads only the size: features come from the tracks
-        for name in names:
-            cv2.imwrite(str(img_dir / name), blank)
-        reader = pycolmap.ImageReaderOptions()
-        if K is None:
-            reader.camera_model = "SIMPLE_PINHOLE"
-            reader.camera_params = f"{1.2 * max(h, w):.3f},{w / 2:.3f},{h / 2:.3f}"
-        else:
-            reader.camera_model = "PINHOLE"
-            reader.camera_params = ",".join(f"{v:.6f}" for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-        pycolmap.Database.open(str(db_path)).close()
-        pycolmap.import_images(db_path, img_dir, pycolmap.CameraMode.SINGLE, names, reader)
-        db = pycolmap.Database.open(str(db_path))
-        try:
-            image_ids = {im.name: im.image_id for im in db.read_all_images()}
-            ids = [image_ids[name] for name in names]
-            for image_id, t in zip(ids, keys, strict=True):
-                db.write_keypoints(image_id, (tracks.xy[t] + 0.5).astype(np.float32))  # COLMAP: centres at .5
-            for a in range(len(keys)):
-                for b in range(a + 1, min(a + 1 + self.overlap, len(keys))):
-                    ia, ib = tracks.shared(keys[a], keys[b])
-                    if len(ia) < MIN_MATCHES:
-                        continue
-                    matches = np.stack([ia, ib], axis=1).astype(np.uint32)
-                    F, inl = cv2.findFundamentalMat(
-                        tracks.xy[keys[a]][ia],
-                        tracks.xy[keys[b]][ib],
-                        cv2.USAC_FAST,
-                        F_THRESHOLD_PX,
-                        0.999,
-                        200,
-                    )
-                    if F is None or F.shape != (3, 3) or int(inl.sum()) < MIN_MATCHES:
-                        continue
-                    geometry = pycolmap.TwoViewGeometry()
-                    geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
-                    geometry.F = F
-                    geometry.inlier_matches = matches[inl[:, 0] > 0]
-                    db.write_matches(ids[a], ids[b], matches)
-                    db.write_two_view_geometry(ids[a], ids[b], geometry)
-        finally:
-            db.close()
 
-
-def _poses_from(rec, tracks: FeatureTracks, K: np.ndarray | None, min_pnp_points: int, size) -> CameraPoses:
-    T = len(tracks.ids)
+def _camera_spec(K: np.ndarray | None, focal: float | None, size: tuple[int, int]) -> tuple[str, str]:
+    """COLMAP camera model and parameters: the given ``K``, else one focal (``focal`` or a wide guess)
+    with the principal point at the image centre (COLMAP's pixel convention)."""
     h, w = size
+    if K is not None:
+        return "PINHOLE", ",".join(f"{v:.6f}" for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    f = 1.2 * max(h, w) if focal is None else focal
+    return "SIMPLE_PINHOLE", f"{f:.6f},{w / 2:.3f},{h / 2:.3f}"
+
+
+def _refine_focal(pycolmap, rec, num_threads: int) -> None:
+    """One global bundle adjustment of ``rec`` that also refines its (single) focal, in place."""
+    options = pycolmap.BundleAdjustmentOptions()
+    options.print_summary = False
+    options.refine_focal_length = True
+    options.refine_principal_point = False
+    options.refine_extra_params = False
+    options.ceres.solver_options.max_num_iterations = MAPPER_OPTIONS["ba_global_max_num_iterations"]
+    options.ceres.solver_options.num_threads = num_threads
+    pycolmap.bundle_adjustment(rec, options)
+
+
+@dataclass(frozen=True)
+class VerifiedPair:
+    """Two keyframes (indices into the keyframe list), their shared tracks ``matches`` ``(M, 2)``
+    (observation indices in each frame), the fundamental matrix (OpenCV pixel convention) and which
+    matches are its inliers ``(M,)``."""
+
+    a: int
+    b: int
+    matches: np.ndarray
+    F: np.ndarray
+    inliers: np.ndarray
+
+
+def verified_pairs(tracks: FeatureTracks, keys: np.ndarray, overlap: int) -> list[VerifiedPair]:
+    """Keyframe pairs up to ``overlap`` keyframes apart that share at least ``MIN_MATCHES`` tracks, each
+    verified by a fundamental matrix with at least ``MIN_MATCHES`` inliers. A pair whose estimation
+    fails (a degenerate configuration OpenCV rejects) is left out."""
+    out = []
+    for a in range(len(keys)):
+        for b in range(a + 1, min(a + 1 + overlap, len(keys))):
+            ia, ib = tracks.shared(keys[a], keys[b])
+            if len(ia) < MIN_MATCHES:
+                continue
+            try:
+                F, inl = cv2.findFundamentalMat(
+                    tracks.xy[keys[a]][ia], tracks.xy[keys[b]][ib], cv2.USAC_FAST, F_THRESHOLD_PX, 0.999, 200
+                )
+            except cv2.error:
+                continue
+            if F is None or F.shape != (3, 3) or inl is None or int(inl.sum()) < MIN_MATCHES:
+                continue
+            matches = np.stack([ia, ib], axis=1).astype(np.uint32)
+            out.append(VerifiedPair(a, b, matches, F, inl[:, 0] > 0))
+    return out
+
+
+def _write_database(
+    pycolmap, db_path, img_dir, tracks: FeatureTracks, keys, pairs: list[VerifiedPair],
+    camera: tuple[str, str], size: tuple[int, int],
+) -> None:  # fmt: skip
+    names = [f"{t:06d}.png" for t in keys]
+    blank = np.zeros(size, np.uint8)  # COLMAP reads only the size: features come from the tracks
+    for name in names:
+        cv2.imwrite(str(img_dir / name), blank)
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model, reader.camera_params = camera
+    pycolmap.Database.open(str(db_path)).close()
+    pycolmap.import_images(db_path, img_dir, pycolmap.CameraMode.SINGLE, names, reader)
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        image_ids = {im.name: im.image_id for im in db.read_all_images()}
+        ids = [image_ids[name] for name in names]
+        for image_id, t in zip(ids, keys, strict=True):
+            db.write_keypoints(image_id, (tracks.xy[t] + 0.5).astype(np.float32))  # COLMAP: centres at .5
+        for pair in pairs:
+            geometry = pycolmap.TwoViewGeometry()
+            geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+            geometry.F = pair.F
+            geometry.inlier_matches = pair.matches[pair.inliers]
+            db.write_matches(ids[pair.a], ids[pair.b], pair.matches)
+            db.write_two_view_geometry(ids[pair.a], ids[pair.b], geometry)
+    finally:
+        db.close()
+
+
+def _poses_from(
+    rec, tracks: FeatureTracks, K: np.ndarray, focal: float | None, min_pnp_points: int
+) -> CameraPoses:
+    T = len(tracks.ids)
     ext = np.tile(np.eye(4), (T, 1, 1))
     known = np.zeros(T, dtype=bool)
     track_xyz: dict[int, np.ndarray] = {}
@@ -230,12 +300,10 @@ def _poses_from(rec, tracks: FeatureTracks, K: np.ndarray | None, min_pnp_points
                 track_xyz[int(tracks.ids[t][k])] = rec.points3D[p.point3D_id].xyz
     if not known.any():
         raise SfMError("COLMAP registered no image")
-    focal = float(next(iter(rec.cameras.values())).params[0]) if K is None else None
-    K_used = np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1.0]]) if K is None else K
     keyframes_registered = int(known.sum())
     guess = interpolate_poses(ext, known)
     for t in np.flatnonzero(~known):
-        pose = register_frame(tracks.xy[t] + 0.5, tracks.ids[t], track_xyz, K_used, guess[t], min_pnp_points)
+        pose = register_frame(tracks.xy[t] + 0.5, tracks.ids[t], track_xyz, K, guess[t], min_pnp_points)
         if pose is not None:
             ext[t], known[t] = pose, True
     observations: dict[int, list[tuple[int, np.ndarray]]] = {}
@@ -243,7 +311,7 @@ def _poses_from(rec, tracks: FeatureTracks, K: np.ndarray | None, min_pnp_points
         for i, xy in zip(tracks.ids[t].tolist(), tracks.xy[t] + 0.5, strict=True):
             if i not in track_xyz:
                 observations.setdefault(i, []).append((int(t), xy))
-    extra = triangulate_tracks(observations, ext, K_used)
+    extra = triangulate_tracks(observations, ext, K)
     first = int(np.flatnonzero(known)[0])
     first_pose = ext[first].copy()  # world := the first registered camera: X_new = first_pose · X_old
     ext[known] = ext[known] @ invert_se3(first_pose)

@@ -3,7 +3,11 @@
 `register_frame`: the world→camera pose of one frame by PnP (OpenCV RANSAC, 2 px, from the
 interpolated guess, then Levenberg-Marquardt on the inliers) between its track observations and the
 3D points of those tracks. On the VITRA example this places the 16 non-keyframes with a per-pair
-rotation error of 0.05-0.07° median (0.67° when they were interpolated at stride 2) in 0.05 s.
+rotation error of 0.05-0.07° median (0.67° when they were interpolated at stride 2) in 0.05 s. A pose
+whose rotation is not determined to ``MAX_ROTATION_STD_DEG`` (1σ, from the fit's covariance) is
+refused: at the edge of a reconstruction a frame may see only a couple of dozen of its points, and such
+a pose moves by degrees when the tracks move by a thousandth of a pixel, so it would make the labels
+depend on the machine's rounding. The frame is then interpolated (flagged unregistered) instead.
 
 `triangulate_tracks`: 3D points of the tracks the reconstruction has no point for, from all the
 registered frames (linear triangulation; kept when every view reprojects within ``max_error`` px, in
@@ -24,13 +28,16 @@ import numpy as np
 
 from handvla.geometry import invert_se3
 
+MAX_ROTATION_STD_DEG = 0.5
+
 
 def register_frame(
     xy: np.ndarray, ids: np.ndarray, track_xyz: dict[int, np.ndarray], K: np.ndarray, guess: np.ndarray,
-    min_points: int = 12,
+    min_points: int = 12, max_rotation_std_deg: float = MAX_ROTATION_STD_DEG,
 ) -> np.ndarray | None:  # fmt: skip
     """World→camera 4x4 pose from the observations ``xy`` (N, 2) of tracks ``ids`` (N,), or None when
-    fewer than ``min_points`` of them have a 3D point or remain PnP inliers."""
+    fewer than ``min_points`` of them have a 3D point or remain PnP inliers, or when the pose's rotation
+    is not determined to ``max_rotation_std_deg`` (see `rotation_std_deg`)."""
     sel = [(k, track_xyz[i]) for k, i in enumerate(ids.tolist()) if i in track_xyz]
     if len(sel) < min_points:
         return None
@@ -44,10 +51,31 @@ def register_frame(
     if not ok or inl is None or len(inl) < min_points:
         return None
     rvec, tvec = cv2.solvePnPRefineLM(X[inl[:, 0]], x[inl[:, 0]], K, None, rvec, tvec)
+    if rotation_std_deg(X[inl[:, 0]], x[inl[:, 0]], K, rvec, tvec) > max_rotation_std_deg:
+        return None
     pose = np.eye(4)
     pose[:3, :3] = cv2.Rodrigues(rvec)[0]
     pose[:3, 3] = tvec[:, 0]
     return pose
+
+
+def rotation_std_deg(
+    X: np.ndarray, x: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray
+) -> float:
+    """The largest standard deviation (degrees) of the rotation of the pose ``rvec, tvec`` fitted to the
+    points ``X`` (N, 3) seen at ``x`` (N, 2): Gauss-Newton covariance ``σ² (JᵀJ)⁻¹`` of the 6 pose
+    parameters, with ``σ²`` the residual variance of the fit (the 3D points are taken as exact)."""
+    proj, J = cv2.projectPoints(X, rvec, tvec, K, None)
+    J = J[:, :6]
+    dof = 2 * len(X) - 6
+    if dof <= 0:
+        return float("inf")
+    sigma2 = float(((proj[:, 0] - x) ** 2).sum()) / dof
+    try:
+        cov = sigma2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return float("inf")
+    return float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3]).max(), 0.0))))
 
 
 def triangulate_tracks(

@@ -6,6 +6,7 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
+from hand_model import needs_model
 from typer.testing import CliRunner
 
 from handvla.cli import app
@@ -26,19 +27,6 @@ def test_clean_world_track():
     assert k[:20].all() and not k[20:].any()
     np.testing.assert_allclose(out[:20, 0, 0], np.linspace(0, 0.3, T)[:20], atol=1e-9)
     assert abs(out[5, 0, 1]) < 1e-9
-
-
-def _model_available() -> bool:
-    from handvla.perception.mediapipe_hands import HandModelError, hand_landmarker_model
-
-    try:
-        hand_landmarker_model(download=False)
-    except HandModelError:
-        return False
-    return True
-
-
-needs_model = pytest.mark.skipif(not _model_available(), reason="no hand landmarker model in the cache")
 
 
 @needs_model

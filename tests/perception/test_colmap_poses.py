@@ -9,7 +9,12 @@ import pytest
 from handvla.geometry import geodesic_angle, intrinsics_matrix, invert_se3
 from handvla.perception.colmap_poses import ColmapPoses
 from handvla.perception.klt_tracks import FeatureTracks, select_keyframes, track_features
-from handvla.perception.track_registration import register_frame, triangulate_tracks
+from handvla.perception.track_registration import (
+    MAX_ROTATION_STD_DEG,
+    register_frame,
+    rotation_std_deg,
+    triangulate_tracks,
+)
 
 H, W = 240, 320
 K = intrinsics_matrix(200.0, 200.0, W / 2, H / 2)
@@ -160,3 +165,38 @@ def test_register_frame_and_triangulate_tracks():
     obs[61] = [(t, xy + [0.0, 10.0 * t]) for t, xy in obs[1]]  # inconsistent: dropped
     pts = triangulate_tracks(obs, exts, K)
     np.testing.assert_allclose(pts, X, atol=1e-6)
+
+
+def test_rotation_std_matches_the_spread_of_refits_and_refuses_weak_poses():
+    """The covariance-based rotation deviation against the spread of PnP fits over noise draws; a pose on
+    a small cluster of points is refused even with enough inliers."""
+    rng = np.random.default_rng(5)
+    pose = np.eye(4)
+    pose[:3, :3] = cv2.Rodrigues(np.array([0.02, -0.1, 0.03]))[0]
+    pose[:3, 3] = [0.1, -0.05, 0.2]
+    world = invert_se3(pose)
+
+    def points(n: int, spread: float) -> np.ndarray:
+        cam = np.column_stack([rng.uniform(-spread, spread, (n, 2)) * 6.0, rng.uniform(5.0, 7.0, n)])
+        return cam @ world[:3, :3].T + world[:3, 3]
+
+    X = points(40, 0.4)
+    clean = _projections(X, pose)
+    predicted, angles = [], []
+    for _ in range(60):
+        x = clean + rng.normal(0, 0.5, clean.shape)
+        fit = register_frame(x, np.arange(len(X)), dict(enumerate(X)), K, pose, max_rotation_std_deg=10.0)
+        rvec, tvec = cv2.Rodrigues(fit[:3, :3])[0], fit[:3, 3:].copy()
+        predicted.append(rotation_std_deg(X, x, K, rvec, tvec))
+        angles.append(cv2.Rodrigues(fit[:3, :3] @ pose[:3, :3].T)[0][:, 0])
+    spread = np.degrees(np.sqrt(np.linalg.eigvalsh(np.cov(np.array(angles).T)).max()))
+    print(f"predicted {np.median(predicted):.4f} spread {spread:.4f}")
+    assert np.median(predicted) == pytest.approx(spread, rel=0.35)
+    assert np.median(predicted) < MAX_ROTATION_STD_DEG
+    # 14 points in a patch of a few pixels: enough inliers, but the rotation is not determined
+    Xc = points(14, 0.004)
+    xc = _projections(Xc, pose) + rng.normal(0, 0.5, (14, 2))
+    assert register_frame(xc, np.arange(14), dict(enumerate(Xc)), K, pose) is None
+    assert (
+        register_frame(xc, np.arange(14), dict(enumerate(Xc)), K, pose, max_rotation_std_deg=1e9) is not None
+    )
