@@ -42,6 +42,14 @@ def _numpy_globals() -> dict[tuple[str, str], Callable[..., Any] | type]:
 NUMPY_GLOBALS: AllowList = _numpy_globals()
 
 
+def refused_global(source: str, module: str, name: str) -> UnsafePickleError:
+    """The error for a pickle that names ``module.name``, outside its allow-list."""
+    return UnsafePickleError(
+        f"{source}: refused to load '{module}.{name}' (not an allowed type; "
+        "the file may be malicious or not in the expected format)"
+    )
+
+
 class RestrictedUnpickler(pickle.Unpickler):
     """An unpickler that resolves only the globals of ``allowed``; ``source`` names the file in errors."""
 
@@ -54,10 +62,7 @@ class RestrictedUnpickler(pickle.Unpickler):
         try:
             return self._allowed[(module, name)]
         except KeyError:
-            raise UnsafePickleError(
-                f"{self._source}: refused to load '{module}.{name}' (not an allowed type; "
-                "the file may be malicious or not in the expected format)"
-            ) from None
+            raise refused_global(self._source, module, name) from None
 
     def persistent_load(self, pid: Any) -> Any:
         raise UnsafePickleError(f"{self._source}: refused a pickle persistent id")

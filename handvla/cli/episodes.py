@@ -21,12 +21,21 @@ def episodes_validate(
         bool, typer.Option(help="Also check the cross-field relations (wrist, camera-space fields).")
     ] = True,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Also list the valid files.")] = False,
+    include_work: Annotated[
+        bool,
+        typer.Option(
+            "--include-work",
+            help="In a dataset directory, also check the other *.npy below it (the work/ motion caches).",
+        ),
+    ] = False,
 ) -> None:
-    """Check episode files: one line per invalid file, then a summary; exit 1 if any is invalid."""
+    """Check episode files (of a dataset directory: its episodic_annotations/): one line per invalid
+    file, then a summary; exit 1 if any is invalid. A file larger than $HANDVLA_MAX_EPISODE_BYTES
+    allows is invalid."""
     from handvla.episodes.validate import validate_paths
 
     with clean_errors():
-        checks = validate_paths(paths, consistency=consistency)
+        checks = validate_paths(paths, consistency=consistency, include_work=include_work)
     for check in checks:
         if not check.valid:
             typer.echo(f"INVALID {check.path}: {'; '.join(check.problems)}")
@@ -55,17 +64,23 @@ def episodes_index(
     directory: Annotated[Path, typer.Argument(help="A dataset directory (with episodic_annotations/).")],
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = False,
 ) -> None:
-    """Build DIR/episode_frame_index.npz and print how many samples it holds."""
+    """Build DIR/episode_frame_index.npz and print how many samples it holds (and, for episodes with
+    none, why)."""
     from handvla.episodes.dataset_dir import FRAME_INDEX_FILE
-    from handvla.episodes.frame_index import build_frame_index
+    from handvla.episodes.frame_index import CAPTIONS_PENDING, index_dataset
 
     with clean_errors():
-        index = build_frame_index(directory, progress=progress)
+        index, unsampled = index_dataset(directory, progress=progress)
     with_samples = int((index.samples_per_episode() > 0).sum())
     typer.echo(
         f"{directory / FRAME_INDEX_FILE}: {len(index)} samples from {with_samples} of "
         f"{index.num_episodes} episodes"
     )
+    for reason, count in sorted(unsampled.items()):
+        typer.echo(f"  {count} {'episode' if count == 1 else 'episodes'} without samples: {reason}")
+    if unsampled[CAPTIONS_PENDING]:
+        command = f"handvla caption {directory} --vlm-base-url URL --vlm-model M"
+        typer.echo(f"  caption the pending ones with: {command}")
 
 
 @app.command("synth")

@@ -4,6 +4,21 @@ from __future__ import annotations
 
 from pathlib import Path
 
+MAX_QUOTED_CHARS = 200  # text quoted inside a reason is cut here, so every reason stays one short line
+
+
+def shorten(text: str) -> str:
+    """``text`` on one line (whitespace runs become one space), cut to `MAX_QUOTED_CHARS`."""
+    text = " ".join(text.split())
+    return text if len(text) <= MAX_QUOTED_CHARS else text[: MAX_QUOTED_CHARS - 3] + "..."
+
+
+def one_line(err: BaseException) -> str:
+    """``Type: message`` of ``err`` (``Type`` alone without a message), `shorten`-ed (to quote it in a
+    reason)."""
+    message = str(err)
+    return shorten(f"{type(err).__name__}: {message}" if message else type(err).__name__)
+
 
 class EpisodeError(ValueError):
     """An episode record (or a part of it) breaks the VITRA-1M format.

@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import io
 import zipfile
-from collections.abc import Iterable
+from collections import Counter
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,7 +27,12 @@ from handvla.episodes.atomic import atomic_write_bytes
 from handvla.episodes.dataset_dir import FRAME_INDEX_FILE, list_episode_files
 from handvla.episodes.motion import kept_pairs
 from handvla.episodes.npy_io import read_episode
-from handvla.episodes.records import Episode
+from handvla.episodes.records import CAPTION_NA, Episode
+
+# Why an episode gives no sample (`unsampled_reason`).
+CAPTIONS_PENDING = "captions pending"
+CAPTIONED_NA = "main hand captioned N/A (dropped)"
+NO_KEPT_PAIR = "main hand never kept in two consecutive frames"
 
 
 class FrameIndexError(ValueError):
@@ -82,6 +88,16 @@ def sample_frames(episode: Episode) -> np.ndarray:
     return kept_pairs(episode.kept(episode.anno_type))
 
 
+def unsampled_reason(episode: Episode) -> str | None:
+    """Why ``episode`` gives no sample (`CAPTIONS_PENDING`, `CAPTIONED_NA` or `NO_KEPT_PAIR`), or
+    None when it gives some."""
+    if not episode.is_captioned:
+        return CAPTIONS_PENDING
+    if episode.caption_status == CAPTION_NA:
+        return CAPTIONED_NA
+    return None if sample_frames(episode).size else NO_KEPT_PAIR
+
+
 def _unicode_ids(ids: list[str]) -> np.ndarray:
     width = max((len(i) for i in ids), default=1)
     return np.array(ids, dtype=f"<U{max(width, 1)}").reshape(len(ids))
@@ -103,16 +119,34 @@ def build_frame_index(directory: str | Path, write: bool = True, progress: bool 
     """The index of every episode under ``directory/episodic_annotations`` (sorted by file name),
     written to ``directory/episode_frame_index.npz`` when ``write``. An invalid episode raises
     `handvla.episodes.errors.EpisodeFileError` naming it."""
+    return index_dataset(directory, write, progress)[0]
+
+
+def index_dataset(
+    directory: str | Path, write: bool = True, progress: bool = False
+) -> tuple[FrameIndex, Counter[str]]:
+    """`build_frame_index`, and how many episodes give no sample for each `unsampled_reason` (so that
+    an index of no samples can say why)."""
     directory = Path(directory)
     files = list_episode_files(directory)
     if progress:
         from tqdm import tqdm
 
         files = tqdm(files, desc="indexing episodes", unit="episode")
-    index = frame_index_from_episodes((path.stem, read_episode(path)) for path in files)
+    unsampled: Counter[str] = Counter()
+
+    def episodes() -> Iterator[tuple[str, Episode]]:
+        for path in files:
+            episode = read_episode(path)
+            reason = unsampled_reason(episode)
+            if reason is not None:
+                unsampled[reason] += 1
+            yield path.stem, episode
+
+    index = frame_index_from_episodes(episodes())
     if write:
         write_frame_index(directory / FRAME_INDEX_FILE, index)
-    return index
+    return index, unsampled
 
 
 def write_frame_index(path: str | Path, index: FrameIndex) -> Path:

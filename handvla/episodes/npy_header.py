@@ -14,6 +14,9 @@ from dataclasses import dataclass
 MAGIC = b"\x93NUMPY"
 ARRAY_ALIGN = 64
 MAX_HEADER_SIZE = 10_000  # numpy's default limit for a header it will parse
+# The most bytes a header we accept takes (magic, version, a 4-byte length, the text): reading this
+# much of a file is enough to parse its header.
+MAX_HEADER_BYTES = len(MAGIC) + 2 + 4 + MAX_HEADER_SIZE
 
 
 class NpyHeaderError(ValueError):

@@ -1,13 +1,10 @@
-"""The pickle of an episode: restricted reading, numpy-1-compatible writing.
+"""The pickle of an episode: numpy-1-compatible writing (reading: `handvla.episodes.bounded_unpickle`).
 
 Episode files hold a 0-d object array whose item is a dict of numpy arrays and scalars, strings,
-ints, floats, None, lists, tuples and dicts. Reading admits only the numpy globals of
-`handvla.safe_pickle.NUMPY_GLOBALS` (both the numpy 1 ``numpy.core`` and the numpy 2
-``numpy._core`` names); everything else in the payload is made of pickle opcodes, not globals.
-
-Writing uses pickle protocol 3 and the ``numpy.core.multiarray`` names whatever numpy is installed,
-as the official files do, so numpy 1.x (which has no ``numpy._core``) loads what we write; it
-refuses any global outside that allow-list, so everything we write is readable by our reader.
+ints, floats, None, lists, tuples and dicts. Writing uses pickle protocol 3 and the
+``numpy.core.multiarray`` names whatever numpy is installed, as the official files do, so numpy 1.x
+(which has no ``numpy._core``) loads what we write; it refuses any global outside
+`handvla.safe_pickle.NUMPY_GLOBALS`, so everything we write is readable by our reader.
 With the same dict, the bytes equal what numpy 1 writes (checked on the official example).
 """
 
@@ -19,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from handvla.safe_pickle import NUMPY_GLOBALS, RestrictedUnpickler
+from handvla.safe_pickle import NUMPY_GLOBALS
 
 PROTOCOL = 3
 
@@ -61,11 +58,3 @@ def dumps_object_array(item: Any) -> bytes:
     buffer = io.BytesIO()
     _Numpy1Pickler(buffer, protocol=PROTOCOL).dump(array)
     return buffer.getvalue()
-
-
-def loads_restricted(payload: bytes, source: str) -> tuple[Any, int]:
-    """Unpickle ``payload`` admitting only numpy arrays and scalars; returns the object and the number
-    of bytes the pickle used. Raises `handvla.safe_pickle.UnsafePickleError` for other globals."""
-    buffer = io.BytesIO(payload)
-    obj = RestrictedUnpickler(buffer, NUMPY_GLOBALS, source, encoding="ASCII").load()
-    return obj, buffer.tell()

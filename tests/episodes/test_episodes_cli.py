@@ -119,9 +119,11 @@ def test_index_and_demo(tmp_path: Path):
     result = _run("index", str(out))
     assert result.exit_code == 0
     index = read_frame_index(out)
-    assert result.output.strip() == (
-        f"{out / 'episode_frame_index.npz'}: {len(index)} samples from 1 of 2 episodes"
-    )
+    assert result.output.strip().splitlines() == [
+        f"{out / 'episode_frame_index.npz'}: {len(index)} samples from 1 of 2 episodes",
+        "  1 episode without samples: captions pending",
+        f"  caption the pending ones with: handvla caption {out} --vlm-base-url URL --vlm-model M",
+    ]
     assert _run("validate", str(out)).exit_code == 0
 
 

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import pickletools
+import re
+import signal
 import struct
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -17,13 +21,16 @@ from handvla.episodes import (
     decode_episode_bytes,
     encode_episode_dict,
     make_synthetic_episode,
+    npy_io,
     read_episode,
     read_episode_dict,
     value_differences,
     write_episode,
     write_episode_dict,
 )
+from handvla.episodes.crafted import CRAFTED
 from handvla.episodes.npy_header import object_scalar_header, parse_npy_header
+from handvla.episodes.npy_io import DEFAULT_MAX_EPISODE_BYTES, MAX_EPISODE_BYTES_ENV, max_episode_bytes
 
 
 @pytest.fixture(params=["generated", "official"])
@@ -287,3 +294,114 @@ def test_writes_are_atomic(synthetic_episode: Episode, tmp_path: Path, monkeypat
         write_episode(path, synthetic_episode.replace(video_name="other"))
     assert path.read_bytes() == before
     assert sorted(p.name for p in path.parent.iterdir()) == ["e.npy"]  # no temporary file left
+
+
+# --- bounded cost -------------------------------------------------------------------------------
+
+_CRAFTED_REASONS = {
+    "object-array-short-list": r"unsafe content: object array of shape \(65536,\)",
+    "object-array-longer-list": r"unsafe content: object array of shape \(2,\)",
+    "object-array-huge-shape": r"unsafe content: object array of shape \(268435456,\)",
+    "memo-2-28": "unsafe content: memo index 268435456 is beyond the 262144 allowed",
+    "nested-tuple-key": "unsafe content: tuples nested more than 64 deep",
+    "opcode-flood": "unsafe content: more than 262144 pickle opcodes",
+    "sparse-2gb": "is 2147483648 bytes, more than the 268435456 an episode may take",
+    "fifo": "is a FIFO, not a regular file",
+}
+
+
+@contextlib.contextmanager
+def _hang_guard(seconds: int = 30) -> Iterator[None]:
+    """Fail instead of hanging forever if a read blocks (a generous guard, not a timing)."""
+
+    def fail(signum: int, frame: object) -> None:
+        raise AssertionError(f"still blocked after {seconds} s")
+
+    previous = signal.signal(signal.SIGALRM, fail)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def test_every_crafted_class_is_covered():
+    assert set(_CRAFTED_REASONS) == set(CRAFTED)
+
+
+@pytest.mark.parametrize("name", sorted(_CRAFTED_REASONS))
+def test_crafted_files_are_refused_in_one_line(tmp_path: Path, name: str):
+    path = CRAFTED[name](tmp_path / f"{name}.npy")
+    with _hang_guard(), pytest.raises(EpisodeFileError, match=_CRAFTED_REASONS[name]) as info:
+        read_episode(path)
+    assert str(info.value).startswith(f"{path}: ") and "\n" not in str(info.value)
+
+
+def test_numpy_itself_is_fooled_by_a_longer_object_list(tmp_path: Path):
+    """Why the reader checks object arrays: numpy keeps the declared shape and fills the rest from
+    whatever memory follows (reading the element would be reading process memory)."""
+    path = CRAFTED["object-array-longer-list"](tmp_path / "longer.npy")
+    notes = np.load(path, allow_pickle=True).item()["notes"]
+    assert notes.shape == (2,) and notes.dtype == object
+
+
+def test_size_limit(tmp_path: Path, synthetic_episode: Episode, monkeypatch: pytest.MonkeyPatch):
+    path = write_episode(tmp_path / "e.npy", synthetic_episode)
+    size = path.stat().st_size
+    assert read_episode(path, max_bytes=size).num_frames == 30
+    with pytest.raises(EpisodeFileError, match=f"is {size} bytes, more than the {size - 1} an episode may"):
+        read_episode(path, max_bytes=size - 1)
+    monkeypatch.setenv(MAX_EPISODE_BYTES_ENV, str(size - 1))
+    assert max_episode_bytes() == size - 1
+    with pytest.raises(EpisodeFileError, match=f"set {MAX_EPISODE_BYTES_ENV} to read larger ones"):
+        read_episode(path)
+    monkeypatch.setenv(MAX_EPISODE_BYTES_ENV, "lots")
+    with pytest.raises(ValueError, match=f"{MAX_EPISODE_BYTES_ENV}='lots': expected a positive number"):
+        read_episode(path)
+    monkeypatch.delenv(MAX_EPISODE_BYTES_ENV)
+    assert max_episode_bytes() == DEFAULT_MAX_EPISODE_BYTES
+
+
+def test_the_header_is_checked_before_the_rest_is_read(tmp_path: Path):
+    path = tmp_path / "floats.npy"
+    text = "{'descr': '<f8', 'fortran_order': False, 'shape': (12500000,), }".ljust(117) + "\n"
+    with open(path, "wb") as file:
+        file.write(b"\x93NUMPY\x01\x00" + struct.pack("<H", len(text)) + text.encode())
+        file.truncate(100_000_128)  # a hole under the size limit
+    with pytest.raises(EpisodeFileError, match=r"dtype '<f8' and shape \(12500000,\), not the 0-d object"):
+        read_episode(path)
+
+
+def test_a_directory_or_device_is_not_read(tmp_path: Path):
+    with pytest.raises(EpisodeFileError, match="is a directory, not an episode file"):
+        read_episode(tmp_path)
+    with _hang_guard(), pytest.raises(EpisodeFileError, match="is a character device, not a regular file"):
+        read_episode("/dev/zero")
+
+
+@pytest.mark.parametrize(
+    ("error", "reason"),
+    [
+        (MemoryError(), "not enough memory to unpickle it"),
+        (RecursionError("too deep"), r"truncated or corrupt pickle payload \(RecursionError: too deep\)"),
+    ],
+)
+def test_unpickler_failures_name_the_file(
+    episode_path: Path, monkeypatch: pytest.MonkeyPatch, error: BaseException, reason: str
+):
+    def fail(*args: object, **kwargs: object) -> None:
+        raise error
+
+    monkeypatch.setattr(npy_io, "load_episode_pickle", fail)
+    with pytest.raises(EpisodeFileError, match=f"^{re.escape(str(episode_path))}: {reason}$"):
+        read_episode(episode_path)
+
+
+def test_a_record_that_breaks_the_checks_is_a_file_error(episode_path: Path, monkeypatch: pytest.MonkeyPatch):
+    def fail(data: object) -> None:
+        raise TypeError("unhashable\ntype")
+
+    monkeypatch.setattr(Episode, "from_dict", staticmethod(fail))
+    with pytest.raises(EpisodeFileError, match=r"unreadable episode record \(TypeError: unhashable type\)$"):
+        read_episode(episode_path)

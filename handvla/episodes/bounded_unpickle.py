@@ -1,0 +1,407 @@
+"""The pickle of an episode read by a bounded, validating opcode interpreter (no ``pickle.Unpickler``).
+
+An allow-list of globals (`handvla.safe_pickle.NUMPY_GLOBALS`) is not enough to read numpy pickles
+from outside safely:
+
+* ``_reconstruct`` followed by ``BUILD`` calls ``ndarray.__setstate__``, and for an object dtype numpy
+  copies the element list without checking it against the declared shape: the rest of the array is
+  whatever memory follows (a crash, or an object read from process memory);
+* the C unpickler grows its memo array to the largest index a ``PUT`` names, so one 5-byte
+  ``LONG_BINPUT`` can cost gigabytes;
+* hashing a dict key made of deeply nested tuples recurses in C without a depth check (a crash).
+
+So `load_episode_pickle` runs the opcode stream itself: `pickletools.genops` decodes each opcode and its
+argument (declared lengths are checked against the bytes present, nothing is allocated ahead), and this
+module keeps the stack, the marks and a dict memo. It builds containers and scalars from opcodes (dict,
+list, tuple, set, frozenset, str, bytes, int, float, bool, None) and admits exactly these calls:
+
+* ``_reconstruct(ndarray, shape, b'b')`` with a shape of no elements (what numpy pickles);
+* ``dtype(typestr, align, copy)`` of a plain bool, integer, float, complex, str, bytes or object type;
+* ``scalar(dtype, data)`` with a built non-object dtype and ``data`` of its item size;
+
+and ``BUILD`` once on each such array or dtype, with the state checked first: an array's dtype must be
+built, its data bytes must be exactly ``prod(shape) * itemsize`` long, and an object array must be 0-d
+with one element (the VITRA format's only object array is the outer 0-d array of the episode dict; at
+most ``max_object_arrays`` are admitted); a dtype's state must equal numpy's own state for that type.
+Opcodes that make other objects (``INST``, ``OBJ``, ``NEWOBJ``, extensions, persistent ids, out-of-band
+buffers) are refused.
+
+Costs are bounded: at most ``max_ops`` opcodes (so every container, the stack and the memo hold fewer
+items than that), memo indices below ``max_ops`` (picklers number memo entries from 0, one per opcode
+at most), tuples nested at most `MAX_TUPLE_DEPTH` deep, arrays of at most `MAX_DIMS` dimensions.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import pickletools
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from handvla.safe_pickle import NUMPY_GLOBALS, UnsafePickleError, refused_global
+
+try:  # numpy >= 2
+    from numpy._core import multiarray as _multiarray
+except ImportError:  # numpy 1.x
+    from numpy.core import multiarray as _multiarray  # type: ignore[no-redef]
+
+# An episode takes on the order of a thousand opcodes however many frames it has (each array is one
+# byte string); this admits a few hundred times that and keeps a stream of one-byte opcodes cheap.
+MAX_OPS = 1 << 18
+MAX_TUPLE_DEPTH = 64  # episode tuples nest 2 deep (caption ranges); hashing deeper ones recurses in C
+MAX_DIMS = 32  # numpy 1's limit (numpy 2 allows 64); episode arrays have at most 4
+_PLAIN_KINDS = "biufcUSO"  # bool, signed, unsigned, float, complex, str, bytes, object
+_CONSTANTS: dict[str, Callable[[], Any]] = {
+    "NONE": lambda: None,
+    "NEWTRUE": lambda: True,
+    "NEWFALSE": lambda: False,
+    "EMPTY_DICT": dict,
+    "EMPTY_LIST": list,
+    "EMPTY_TUPLE": tuple,
+    "EMPTY_SET": set,
+}
+
+
+def _is_shape(value: Any) -> bool:
+    return type(value) is tuple and len(value) <= MAX_DIMS and all(type(n) is int and n >= 0 for n in value)
+
+
+class _Machine:
+    """The stack machine of one load; see the module docstring for what it admits."""
+
+    def __init__(self, source: str, encoding: str, max_ops: int, max_object_arrays: int):
+        self.source = source
+        self.encoding = encoding
+        self.max_ops = max_ops
+        self.max_object_arrays = max_object_arrays
+        self.stack: list[Any] = []
+        self.marks: list[list[Any]] = []
+        self.memo: dict[int, Any] = {}
+        self.object_arrays = 0
+        # Objects awaiting / past their one BUILD, by id; the values keep them alive so ids stay unique.
+        self.unbuilt_arrays: dict[int, np.ndarray] = {}
+        self.unbuilt_dtypes: dict[int, np.dtype] = {}
+        self.built_dtypes: dict[int, np.dtype] = {}
+        self.tuple_depth: dict[int, tuple[Any, int]] = {}
+
+    def refuse(self, what: str) -> UnsafePickleError:
+        return UnsafePickleError(f"{self.source}: {what}")
+
+    # --- the stream ---------------------------------------------------------------------------
+
+    def run(self, file: io.BytesIO) -> tuple[Any, int]:
+        start = file.tell()
+        for count, (opcode, arg, pos) in enumerate(pickletools.genops(file)):
+            if count >= self.max_ops:
+                raise self.refuse(f"more than {self.max_ops} pickle opcodes")
+            name = opcode.name
+            try:
+                if name == "STOP":
+                    return self.stack.pop(), pos + 1 - start
+                handler = _HANDLERS.get(name)
+                if handler is None:
+                    raise self.refuse(f"refused pickle opcode {name} (episode files never use it)")
+                handler(self, name, arg)
+            except UnsafePickleError:
+                raise
+            except (IndexError, KeyError, TypeError) as err:
+                raise ValueError(f"malformed pickle at byte {pos} ({name}: {type(err).__name__})") from None
+        raise ValueError("pickle ended without STOP")
+
+    # --- opcode handlers: (self, opcode name, decoded argument) -----------------------------------
+
+    def push_arg(self, name: str, arg: Any) -> None:
+        self.stack.append(arg)
+
+    def push_constant(self, name: str, arg: Any) -> None:
+        self.stack.append(_CONSTANTS[name]())
+
+    def push_string(self, name: str, arg: str) -> None:
+        """Python 2 strings: pickletools decodes them as latin-1, pickle with ``encoding``."""
+        raw = arg.encode("latin-1")
+        self.stack.append(raw if self.encoding == "bytes" else raw.decode(self.encoding))
+
+    def put(self, name: str, arg: Any) -> None:
+        index = len(self.memo) if name == "MEMOIZE" else int(arg)
+        if not 0 <= index < self.max_ops:
+            raise self.refuse(f"memo index {index} is beyond the {self.max_ops} allowed")
+        self.memo[index] = self.stack[-1]
+
+    def get(self, name: str, arg: Any) -> None:
+        self.stack.append(self.memo[int(arg)])
+
+    def mark(self, name: str, arg: Any) -> None:
+        self.marks.append(self.stack)
+        self.stack = []
+
+    def pop(self, name: str, arg: Any) -> None:
+        if name == "POP" and self.stack:
+            self.stack.pop()
+        else:
+            self.pop_mark()
+
+    def dup(self, name: str, arg: Any) -> None:
+        self.stack.append(self.stack[-1])
+
+    def tuple_(self, name: str, arg: Any) -> None:
+        if name == "TUPLE":
+            items = self.pop_mark()
+        else:
+            n = int(name[-1])
+            if len(self.stack) < n:
+                raise IndexError("stack underflow")
+            items = self.stack[-n:]
+            del self.stack[-n:]
+        self.stack.append(self.make_tuple(items))
+
+    # (``self.stack`` is the stack below the mark only once `pop_mark` has returned.)
+
+    def list_(self, name: str, arg: Any) -> None:
+        items = self.pop_mark()
+        self.stack.append(items)
+
+    def dict_(self, name: str, arg: Any) -> None:
+        items = self.pop_mark()
+        self.stack.append(self.set_items({}, items))
+
+    def frozenset_(self, name: str, arg: Any) -> None:
+        items = self.pop_mark()
+        self.stack.append(frozenset(items))
+
+    def append(self, name: str, arg: Any) -> None:
+        items = self.pop_mark() if name == "APPENDS" else [self.stack.pop()]
+        self.top(list).extend(items)
+
+    def setitem(self, name: str, arg: Any) -> None:
+        if name == "SETITEMS":
+            items = self.pop_mark()
+        else:
+            if len(self.stack) < 3:
+                raise IndexError("stack underflow")
+            items = self.stack[-2:]
+            del self.stack[-2:]
+        self.set_items(self.top(dict), items)
+
+    def additems(self, name: str, arg: Any) -> None:
+        items = self.pop_mark()
+        self.top(set).update(items)
+
+    def global_(self, name: str, arg: Any) -> None:
+        if name == "GLOBAL":
+            module, _, attr = arg.partition(" ")
+        else:
+            attr = self.stack.pop()
+            module = self.stack.pop()
+            if type(module) is not str or type(attr) is not str:
+                raise self.refuse("STACK_GLOBAL names that are not strings")
+        self.stack.append(self.find_class(module, attr))
+
+    def reduce(self, name: str, arg: Any) -> None:
+        args = self.stack.pop()
+        self.stack[-1] = self.call(self.stack[-1], args)
+
+    def build_top(self, name: str, arg: Any) -> None:
+        state = self.stack.pop()
+        self.build(self.stack[-1], state)
+
+    def ignore(self, name: str, arg: Any) -> None:
+        """PROTO and FRAME: pickletools already reads frames as part of the stream."""
+
+    def pop_mark(self) -> list[Any]:
+        items = self.stack
+        self.stack = self.marks.pop()
+        return items
+
+    def top(self, kind: type) -> Any:
+        target = self.stack[-1]
+        if type(target) is not kind:
+            raise self.refuse(f"refused to add items to a {type(target).__name__}, not a {kind.__name__}")
+        return target
+
+    # --- containers ---------------------------------------------------------------------------
+
+    def make_tuple(self, items: list[Any]) -> tuple[Any, ...]:
+        """The tuple of ``items``, refused past `MAX_TUPLE_DEPTH` of tuples in tuples (hashing one
+        recurses through them in C; a frozenset caches its items' hashes, so it ends the chain)."""
+        result = tuple(items)
+        depth = 1 + max((self.depth_of(item) for item in items), default=0)
+        if depth > MAX_TUPLE_DEPTH:
+            raise self.refuse(f"tuples nested more than {MAX_TUPLE_DEPTH} deep")
+        if depth > 1:
+            self.tuple_depth[id(result)] = (result, depth)
+        return result
+
+    def depth_of(self, item: Any) -> int:
+        if type(item) is not tuple:
+            return 0
+        known = self.tuple_depth.get(id(item))
+        return known[1] if known is not None else 1
+
+    def set_items(self, target: dict[Any, Any], items: list[Any]) -> dict[Any, Any]:
+        if len(items) % 2:
+            raise self.refuse("a dict with an odd number of keys and values")
+        for i in range(0, len(items), 2):
+            target[items[i]] = items[i + 1]
+        return target
+
+    # --- globals and calls --------------------------------------------------------------------
+
+    def find_class(self, module: str, name: str) -> Any:
+        try:
+            return NUMPY_GLOBALS[(module, name)]
+        except KeyError:
+            raise refused_global(self.source, module, name) from None
+
+    def call(self, func: Any, args: Any) -> Any:
+        if type(args) is not tuple:
+            raise self.refuse(f"call arguments are a {type(args).__name__}, not a tuple")
+        if func is _multiarray._reconstruct:
+            return self.reconstruct(*args)
+        if func is np.dtype:
+            return self.new_dtype(*args)
+        if func is _multiarray.scalar:
+            return self.scalar(*args)
+        raise self.refuse(f"refused to call {getattr(func, '__name__', type(func).__name__)}")
+
+    def reconstruct(self, cls: Any, shape: Any, typecode: Any) -> np.ndarray:
+        if cls is not np.ndarray or not _is_shape(shape) or math.prod(shape) or typecode not in (b"b", "b"):
+            raise self.refuse(f"_reconstruct{(cls, shape, typecode)!r} is not how numpy pickles an array")
+        array = _multiarray._reconstruct(np.ndarray, shape, typecode)
+        self.unbuilt_arrays[id(array)] = array
+        return array
+
+    def new_dtype(self, typestr: Any, align: Any = False, copy: Any = True) -> np.dtype:
+        # numpy pickles (typestr, 0, 1) or (typestr, False, True). ``copy`` must be true: BUILD on an
+        # uncopied dtype would change numpy's shared descriptor of that type for the whole process.
+        well_typed = type(typestr) is str and type(align) in (bool, int) and type(copy) in (bool, int)
+        if not well_typed or (align, copy) != (0, 1):
+            raise self.refuse(f"dtype{(typestr, align, copy)!r} is not how numpy pickles a dtype")
+        try:
+            dtype = np.dtype(typestr, align, copy)
+        except (TypeError, ValueError) as err:
+            raise self.refuse(f"unknown dtype {typestr!r} ({err})") from None
+        if dtype.kind not in _PLAIN_KINDS or dtype.fields is not None or dtype.subdtype is not None:
+            raise self.refuse(f"dtype {typestr!r} is not a plain numeric, str, bytes or object type")
+        self.unbuilt_dtypes[id(dtype)] = dtype
+        return dtype
+
+    def scalar(self, dtype: Any, data: Any = None) -> Any:
+        if id(dtype) not in self.built_dtypes or dtype.kind == "O":
+            raise self.refuse("a numpy scalar of an unbuilt or object dtype")
+        if type(data) is not bytes or len(data) != dtype.itemsize:
+            size = len(data) if isinstance(data, bytes) else type(data).__name__
+            raise self.refuse(f"a {dtype} scalar of {size} bytes (expected {dtype.itemsize})")
+        return _multiarray.scalar(dtype, data)
+
+    # --- BUILD --------------------------------------------------------------------------------
+
+    def build(self, inst: Any, state: Any) -> None:
+        if self.unbuilt_arrays.get(id(inst)) is inst:
+            self.check_array_state(state)
+            del self.unbuilt_arrays[id(inst)]
+            inst.__setstate__(state)
+        elif self.unbuilt_dtypes.get(id(inst)) is inst:
+            self.check_dtype_state(inst, state)
+            del self.unbuilt_dtypes[id(inst)]
+            inst.__setstate__(state)
+            self.built_dtypes[id(inst)] = inst
+        else:
+            raise self.refuse(f"refused BUILD on a {type(inst).__name__} (only on new arrays and dtypes)")
+
+    def check_array_state(self, state: Any) -> None:
+        if not (type(state) is tuple and len(state) == 5):
+            raise self.refuse("array state is not numpy's (version, shape, dtype, fortran, data)")
+        version, shape, dtype, fortran, data = state
+        if version != 1 or not _is_shape(shape) or type(fortran) is not bool:
+            raise self.refuse(f"array state with version {version!r}, shape {shape!r}, fortran {fortran!r}")
+        if id(dtype) not in self.built_dtypes:
+            raise self.refuse("array state with an unbuilt dtype")
+        if dtype.kind == "O":
+            if shape != ():
+                raise self.refuse(
+                    f"object array of shape {shape} (episode files hold one object array, the 0-d "
+                    "outer array of the episode dict)"
+                )
+            if type(data) is not list or len(data) != 1:
+                count = len(data) if type(data) is list else type(data).__name__
+                raise self.refuse(f"0-d object array state holds {count} elements, not 1")
+            self.object_arrays += 1
+            if self.object_arrays > self.max_object_arrays:
+                raise self.refuse(f"more than {self.max_object_arrays} object arrays")
+            return
+        if type(data) is not bytes:
+            raise self.refuse(f"array data is a {type(data).__name__}, not bytes")
+        expected = math.prod(shape) * dtype.itemsize
+        if len(data) != expected:
+            raise self.refuse(
+                f"array of shape {shape} and dtype {dtype} needs {expected} bytes, its state has {len(data)}"
+            )
+
+    def check_dtype_state(self, dtype: np.dtype, state: Any) -> None:
+        if not (type(state) is tuple and len(state) == 8 and state[1] in ("<", ">", "|", "=")):
+            raise self.refuse(f"dtype state {state!r:.80} is not numpy's")
+        byteorder, elsize = state[1], state[5]
+        try:
+            if dtype.kind in "US":
+                if type(elsize) is not int or elsize < 0 or elsize % dtype.alignment:
+                    raise ValueError(f"item size {elsize!r}")
+                reference = np.dtype((dtype.type, elsize // dtype.alignment))
+            else:
+                reference = np.dtype(dtype.type)
+            if byteorder in "<>":
+                reference = reference.newbyteorder(byteorder)
+        except (TypeError, ValueError) as err:
+            raise self.refuse(f"dtype state for {dtype} ({err})") from None
+        if reference.__reduce__()[2] != state:
+            raise self.refuse(f"dtype state {state!r:.80} is not numpy's for {reference}")
+
+
+def _handlers() -> dict[str, Callable[[_Machine, str, Any], None]]:
+    """Opcode name -> handler. Opcodes not listed (``INST``, ``OBJ``, ``NEWOBJ``, ``NEWOBJ_EX``,
+    ``EXT1/2/4``, ``PERSID``, ``BINPERSID``, ``NEXT_BUFFER``, ``READONLY_BUFFER``) are refused: they
+    make objects of other types, and episode files never use them."""
+    groups: dict[Callable[[_Machine, str, Any], None], str] = {
+        _Machine.push_arg: "INT BININT BININT1 BININT2 LONG LONG1 LONG4 FLOAT BINFLOAT UNICODE "
+        "SHORT_BINUNICODE BINUNICODE BINUNICODE8 SHORT_BINBYTES BINBYTES BINBYTES8 BYTEARRAY8",
+        _Machine.push_constant: " ".join(_CONSTANTS),
+        _Machine.push_string: "STRING BINSTRING SHORT_BINSTRING",
+        _Machine.put: "PUT BINPUT LONG_BINPUT MEMOIZE",
+        _Machine.get: "GET BINGET LONG_BINGET",
+        _Machine.mark: "MARK",
+        _Machine.pop: "POP POP_MARK",
+        _Machine.dup: "DUP",
+        _Machine.tuple_: "TUPLE TUPLE1 TUPLE2 TUPLE3",
+        _Machine.list_: "LIST",
+        _Machine.dict_: "DICT",
+        _Machine.frozenset_: "FROZENSET",
+        _Machine.append: "APPEND APPENDS",
+        _Machine.setitem: "SETITEM SETITEMS",
+        _Machine.additems: "ADDITEMS",
+        _Machine.global_: "GLOBAL STACK_GLOBAL",
+        _Machine.reduce: "REDUCE",
+        _Machine.build_top: "BUILD",
+        _Machine.ignore: "PROTO FRAME",
+    }
+    return {name: handler for handler, names in groups.items() for name in names.split()}
+
+
+_HANDLERS = _handlers()
+
+
+def load_episode_pickle(
+    payload: io.BytesIO,
+    source: str,
+    encoding: str = "ASCII",
+    max_ops: int = MAX_OPS,
+    max_object_arrays: int = 1,
+) -> tuple[Any, int]:
+    """Unpickle from ``payload`` (read from its current position) as the module docstring describes.
+
+    Returns the object and the number of bytes the pickle used. Raises
+    `handvla.safe_pickle.UnsafePickleError` (naming ``source``) for anything refused and ValueError
+    for a malformed or truncated stream; nothing from the payload runs.
+    """
+    return _Machine(source, encoding, max_ops, max_object_arrays).run(payload)
