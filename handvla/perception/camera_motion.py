@@ -92,10 +92,13 @@ def klt_rotations(
         p0, p1 = track_pair(grays[t], grays[t + 1], None if masks is None else masks[t])
         if len(p0) < 15:
             continue
-        E, inl = cv2.findEssentialMat(p0, p1, K, cv2.RANSAC, 0.999, 1.0)
-        if E is None or E.shape != (3, 3):
+        try:
+            E, inl = cv2.findEssentialMat(p0, p1, K, cv2.RANSAC, 0.999, 1.0)
+            if E is None or E.shape != (3, 3):
+                continue
+            _, R, _, _ = cv2.recoverPose(E, p0, p1, K, mask=inl)
+        except cv2.error:  # degenerate correspondences (e.g. a few repeated positions): no rotation
             continue
-        _, R, _, _ = cv2.recoverPose(E, p0, p1, K, mask=inl)
         if np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))) > 30:  # 180° flips
             continue
         rots[t], ok[t] = R, True

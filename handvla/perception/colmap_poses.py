@@ -39,8 +39,10 @@ extracting, 4.2 s matching and 7.4 s mapping on the example (31.8 + 6.0 + 15.2 s
   pairs, a smooth function of the tracks, those choices hold, and the final refinement is a local step.
   PnP frames whose rotation the tracks do not determine are refused (`track_registration`). The
   tolerance is tested in ``tests/labeling/test_motion_reproducible.py``.
-* **Failures:** the largest model is used; when no model is found, or the refined focal leaves the
-  searched range, `SfMError` is raised.
+* **Failures:** the largest model is used. Pairs whose verification OpenCV refuses (degenerate point
+  layouts make USAC assert) are left out. `SfMError` is raised when no keyframe pair is verified
+  (textureless, static or covered frames), when COLMAP finds no model or fails, or when the refined
+  focal leaves the searched range; the labeling falls back to rotation-only KLT cameras and notes it.
 * **Frame:** world = the first registered camera (up to the SfM's arbitrary scale; `CameraPoses.metric`
   False until `handvla.perception.scale` sets the scale).
 """
@@ -149,6 +151,21 @@ class ColmapPoses:
         else:
             keys = keyframe_indices(len(frames), self.stride)
         pairs = verified_pairs(tracks, keys, self.overlap)
+        if not pairs:
+            raise SfMError(
+                f"no two of the {len(keys)} keyframes share {MIN_MATCHES} tracks consistent with one camera "
+                "motion (textureless, static or covered frames)"
+            )
+        try:
+            return self._reconstruct(pycolmap, tracks, keys, pairs, K, (h, w))
+        except SfMError:
+            raise
+        except (RuntimeError, ValueError, cv2.error, np.linalg.LinAlgError) as err:
+            raise SfMError(f"COLMAP failed on {len(keys)} keyframes: {err}") from err
+
+    def _reconstruct(self, pycolmap, tracks: FeatureTracks, keys, pairs, K, size) -> CameraPoses:
+        """Mapping, focal refinement and PnP of the other frames (see the module docstring)."""
+        h, w = size
         calibrate = K is None
         selfcal = None
         if calibrate:

@@ -45,12 +45,15 @@ def register_frame(
     x = np.ascontiguousarray(xy[[k for k, _ in sel]], dtype=np.float64)
     rvec = cv2.Rodrigues(guess[:3, :3])[0]
     tvec = guess[:3, 3].reshape(3, 1).copy()
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(
-        X, x, K, None, rvec, tvec, True, 100, 2.0, 0.999, flags=cv2.SOLVEPNP_ITERATIVE
-    )
-    if not ok or inl is None or len(inl) < min_points:
+    try:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            X, x, K, None, rvec, tvec, True, 100, 2.0, 0.999, flags=cv2.SOLVEPNP_ITERATIVE
+        )
+        if not ok or inl is None or len(inl) < min_points:
+            return None
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl[:, 0]], x[inl[:, 0]], K, None, rvec, tvec)
+    except cv2.error:  # degenerate point sets OpenCV refuses: the frame is not placed
         return None
-    rvec, tvec = cv2.solvePnPRefineLM(X[inl[:, 0]], x[inl[:, 0]], K, None, rvec, tvec)
     if rotation_std_deg(X[inl[:, 0]], x[inl[:, 0]], K, rvec, tvec) > max_rotation_std_deg:
         return None
     pose = np.eye(4)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from handvla.geometry import geodesic_angle, intrinsics_matrix, invert_se3
-from handvla.perception.colmap_poses import ColmapPoses
+from handvla.perception.colmap_poses import ColmapPoses, SfMError, verified_pairs
 from handvla.perception.klt_tracks import FeatureTracks, select_keyframes, track_features
 from handvla.perception.track_registration import (
     MAX_ROTATION_STD_DEG,
@@ -200,3 +200,27 @@ def test_rotation_std_matches_the_spread_of_refits_and_refuses_weak_poses():
     assert (
         register_frame(xc, np.arange(14), dict(enumerate(Xc)), K, pose, max_rotation_std_deg=1e9) is not None
     )
+
+
+def test_degenerate_inputs_are_refused_not_raised():
+    """Correspondences on a handful of repeated positions make OpenCV's USAC assert (``!model.empty()``)
+    for some draws: such pairs are left out, never raised. Frames almost entirely masked (hands covering
+    the view) give `SfMError`, the documented fallback, not another exception."""
+    rng = np.random.default_rng(0)
+    raised = 0
+    for _ in range(300):
+        base = rng.uniform(0, 480, (4, 2)).round()
+        p = base[rng.integers(0, 4, 30)]
+        q = p + rng.normal(0, rng.choice([0.0, 0.1, 5.0]), p.shape) + rng.uniform(-20, 20, 2)
+        tracks = FeatureTracks(ids=[np.arange(30)] * 2, xy=[p, q], num_tracks=30)
+        try:
+            cv2.findFundamentalMat(p, q, cv2.USAC_FAST, 0.5, 0.999, 200)
+        except cv2.error:
+            raised += 1
+        assert all(pair.F.shape == (3, 3) for pair in verified_pairs(tracks, np.arange(2), overlap=1))
+    print(f"OpenCV raised on {raised} of 300 degenerate pairs")
+    frames = _scene([0.01, 0.03, 0.0], [0.04, 0.01, 0.02], n=8)[0]
+    covered = np.full((H, W), 255, np.uint8)
+    covered[:12, :12] = 0  # a corner of background left
+    with pytest.raises(SfMError):
+        ColmapPoses()(frames, [covered] * len(frames), None)
