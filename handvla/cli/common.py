@@ -41,6 +41,21 @@ def secret_option(value: str | None, file: Path | None, option: str) -> str | No
     return secret
 
 
+# Commands that run MediaPipe: its native (C++ / LiteRT) logging stays off the terminal unless asked for.
+Verbose = Annotated[
+    bool,
+    typer.Option("--verbose", help="Show the native MediaPipe / LiteRT / glog logging (hidden by default)."),
+]
+
+
+def apply_verbose(verbose: bool) -> None:
+    """With ``--verbose``, let native logging through (`handvla.perception.native_logs.show_native_logs`)."""
+    if verbose:
+        from handvla.perception.native_logs import show_native_logs
+
+        show_native_logs()
+
+
 # The VLM endpoint options of every command that captions (flags > config file > environment).
 VlmBaseUrl = Annotated[str | None, typer.Option(help="OpenAI-compatible endpoint (or OPENAI_BASE_URL).")]
 VlmModel = Annotated[str | None, typer.Option(help="VLM model name (or HANDVLA_VLM_MODEL).")]

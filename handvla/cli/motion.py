@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from handvla.cli.common import Verbose, apply_verbose
+
 app = typer.Typer(add_completion=False, help=__doc__)
 
 
@@ -30,8 +32,10 @@ def motion(
         float,
         typer.Option("--overlap-seconds", help="frames shared by consecutive clips (at most half a clip)"),
     ] = 2.0,
+    verbose: Verbose = False,
 ) -> None:
     """Label VIDEO (camera, intrinsics, both hands) and write the episode to OUT."""
+    apply_verbose(verbose)
     from handvla.episodes import write_episode
     from handvla.labeling import MotionOptions, label_motion
     from handvla.labeling.motion_clips import check_clip_options

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from handvla.cli.common import EXIT_ERROR, clean_errors
+from handvla.cli.common import EXIT_ERROR, Verbose, apply_verbose, clean_errors
 
 
 def predict(
@@ -48,8 +48,10 @@ def predict(
     ] = None,
     fps: Annotated[float, typer.Option(help="Frame rate of the MP4.")] = 8.0,
     video: Annotated[bool, typer.Option(help="Write trajectories.mp4.")] = True,
+    verbose: Verbose = False,
 ) -> None:
     """Predict K chunks, integrate them into 17 camera-frame poses per hand, write NPZ, JSON, PNG, MP4."""
+    apply_verbose(verbose)
     from handvla.inference.predictor import Predictor, check_samples
     from handvla.inference.single_image import predict_single_image, prepare_single_image
 

@@ -10,11 +10,13 @@ import typer
 
 from handvla.cli.common import (
     EXIT_INVALID,
+    Verbose,
     VlmApiKey,
     VlmApiKeyFile,
     VlmBaseUrl,
     VlmConfig,
     VlmModel,
+    apply_verbose,
     clean_errors,
     secret_option,
 )
@@ -56,8 +58,10 @@ def process(
     vlm_api_key: VlmApiKey = None,
     vlm_api_key_file: VlmApiKeyFile = None,
     vlm_config: VlmConfig = None,
+    verbose: Verbose = False,
 ) -> None:
     """Motion labeling -> segmentation -> captioning -> episodes, resumable; a manifest per video."""
+    apply_verbose(verbose)
     from handvla.labeling.caption.settings import resolve_vlm_settings
     from handvla.labeling.motion_clips import check_clip_options
     from handvla.pipeline.runner import process as run
@@ -104,8 +108,10 @@ def demo(
         Path | None, typer.Option(help="A video to process (default: the official example clip).")
     ] = None,
     out: Annotated[Path, typer.Option(help="The dataset directory to write.")] = Path("out/demo"),
+    verbose: Verbose = False,
 ) -> None:
     """Run `handvla process` on one video with the embedded defaults (CPU, local, captions pending)."""
+    apply_verbose(verbose)
     from handvla.pipeline.runner import process as run
 
     with clean_errors():

@@ -24,17 +24,20 @@ against 16/25 at 0.5; the rare extra hand it adds is removed later as a short tr
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
 import zipfile
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from handvla.perception.hand_tracks import stable_sides
 from handvla.perception.handedness import mirror_vote as vote_with_mirror
+from handvla.perception.native_logs import quiet_native_logs
 from handvla.perception.protocols import HandDetections, HandObservation
 
 MODEL_NAME = "hand_landmarker.task"
@@ -117,38 +120,62 @@ class MediaPipeHands:
         self.num_hands = int(num_hands)
 
     def __call__(self, frames: Iterable[np.ndarray], fps: float) -> HandDetections:
-        try:
-            import mediapipe as mp
-            from mediapipe.tasks.python import BaseOptions, vision
-        except (ImportError, OSError) as err:  # pragma: no cover - environment problem
-            raise HandModelError(f"mediapipe (>= 0.10.30, Tasks API) is not usable: {err}") from err
-        model = hand_landmarker_model(self.model_path)
-        options = vision.HandLandmarkerOptions(
-            base_options=BaseOptions(model_asset_path=str(model)),
-            running_mode=vision.RunningMode.VIDEO,
-            num_hands=self.num_hands,
-            min_hand_detection_confidence=self.confidence,
-            min_hand_presence_confidence=self.confidence,
-            min_tracking_confidence=self.confidence,
-        )
         found: list[list[HandObservation]] = []
         size = (0, 0)
         fps = float(fps) if fps and fps > 0 else 30.0
-        landmarker = vision.HandLandmarker.create_from_options(options)
-        try:
+        with open_landmarker(self.model_path, self.confidence, self.num_hands, video=True) as landmarker:
             last_ms = -1
             for t, frame in enumerate(frames):
                 frame = np.ascontiguousarray(frame)
                 size = frame.shape[:2]
                 ms = max(int(round(t * 1000.0 / fps)), last_ms + 1)
                 last_ms = ms
-                result = landmarker.detect_for_video(
-                    mp.Image(image_format=mp.ImageFormat.SRGB, data=frame), ms
-                )
-                found.append(_hands(result, size))
-        finally:
-            landmarker.close()
+                found.append(run_landmarker(landmarker, frame, ms))
         return HandDetections(frames=stable_sides(found), image_size=(int(size[0]), int(size[1])))
+
+
+@contextlib.contextmanager
+def open_landmarker(
+    model_path: str | Path | None = None, confidence: float = 0.3, num_hands: int = 2, video: bool = False
+) -> Iterator[Any]:
+    """A MediaPipe ``HandLandmarker`` (VIDEO mode with ``video``, else IMAGE mode) with one confidence for
+    detection, presence and tracking, created and closed with its native logging kept quiet
+    (`handvla.perception.native_logs`)."""
+    try:
+        from mediapipe.tasks.python import BaseOptions, vision
+    except (ImportError, OSError) as err:  # pragma: no cover - environment problem
+        raise HandModelError(f"mediapipe (>= 0.10.30, Tasks API) is not usable: {err}") from err
+    options = vision.HandLandmarkerOptions(
+        base_options=BaseOptions(model_asset_path=str(hand_landmarker_model(model_path))),
+        running_mode=vision.RunningMode.VIDEO if video else vision.RunningMode.IMAGE,
+        num_hands=int(num_hands),
+        min_hand_detection_confidence=float(confidence),
+        min_hand_presence_confidence=float(confidence),
+        min_tracking_confidence=float(confidence),
+    )
+    with quiet_native_logs():
+        landmarker = vision.HandLandmarker.create_from_options(options)
+    try:
+        yield landmarker
+    finally:
+        with quiet_native_logs():
+            landmarker.close()
+
+
+def run_landmarker(
+    landmarker: Any, image_rgb: np.ndarray, timestamp_ms: int | None = None
+) -> list[HandObservation]:
+    """The hands a landmarker of `open_landmarker` finds in a contiguous RGB ``(H, W, 3)`` uint8 image
+    (``timestamp_ms`` for VIDEO mode), native logging kept quiet; pixels in that image."""
+    import mediapipe as mp
+
+    image = mp.Image(image_format=mp.ImageFormat.SRGB, data=image_rgb)
+    with quiet_native_logs():
+        if timestamp_ms is None:
+            result = landmarker.detect(image)
+        else:
+            result = landmarker.detect_for_video(image, timestamp_ms)
+    return _hands(result, image_rgb.shape[:2])
 
 
 def _hands(result, size: tuple[int, int]) -> list[HandObservation]:
@@ -179,6 +206,28 @@ def _one_per_side(hands: list[HandObservation]) -> dict[str, HandObservation]:
     return found
 
 
+def detect_hands(
+    image_rgb: np.ndarray,
+    model_path: str | Path | None = None,
+    confidence: float = 0.3,
+    num_hands: int = 2,
+    mirror_vote: bool = True,
+) -> list[HandObservation]:
+    """Every hand in one RGB ``(H, W, 3)`` uint8 image with HandLandmarker in IMAGE mode (no tracking),
+    two of one side included. With ``mirror_vote`` the sides are decided together with the detections in
+    the mirrored image (`handvla.perception.handedness.mirror_vote`)."""
+    image_rgb = np.ascontiguousarray(image_rgb, dtype=np.uint8)
+    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+        raise ValueError(f"image must be (H, W, 3) RGB, got shape {image_rgb.shape}")
+    width = image_rgb.shape[1]
+    with open_landmarker(model_path, confidence, num_hands) as landmarker:
+        hands = run_landmarker(landmarker, image_rgb)
+        if mirror_vote and hands:
+            mirrored = run_landmarker(landmarker, np.ascontiguousarray(image_rgb[:, ::-1]))
+            hands = vote_with_mirror(hands, mirrored, width)
+    return hands
+
+
 def detect_image(
     image_rgb: np.ndarray,
     model_path: str | Path | None = None,
@@ -186,33 +235,6 @@ def detect_image(
     num_hands: int = 2,
     mirror_vote: bool = True,
 ) -> dict[str, HandObservation]:
-    """Hands in one RGB ``(H, W, 3)`` uint8 image with HandLandmarker in IMAGE mode (no tracking),
-    one `HandObservation` per side (the higher-scoring one when two carry the same side). With
-    ``mirror_vote`` the sides are decided together with the detections in the mirrored image
-    (`handvla.perception.handedness.mirror_vote`)."""
-    try:
-        import mediapipe as mp
-        from mediapipe.tasks.python import BaseOptions, vision
-    except (ImportError, OSError) as err:  # pragma: no cover - environment problem
-        raise HandModelError(f"mediapipe (>= 0.10.30, Tasks API) is not usable: {err}") from err
-    image_rgb = np.ascontiguousarray(image_rgb, dtype=np.uint8)
-    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
-        raise ValueError(f"image must be (H, W, 3) RGB, got shape {image_rgb.shape}")
-    options = vision.HandLandmarkerOptions(
-        base_options=BaseOptions(model_asset_path=str(hand_landmarker_model(model_path))),
-        running_mode=vision.RunningMode.IMAGE,
-        num_hands=int(num_hands),
-        min_hand_detection_confidence=float(confidence),
-        min_hand_presence_confidence=float(confidence),
-    )
-    size = image_rgb.shape[:2]
-    landmarker = vision.HandLandmarker.create_from_options(options)
-    try:
-        hands = _hands(landmarker.detect(mp.Image(image_format=mp.ImageFormat.SRGB, data=image_rgb)), size)
-        if mirror_vote and hands:
-            mirrored = np.ascontiguousarray(image_rgb[:, ::-1])
-            result = landmarker.detect(mp.Image(image_format=mp.ImageFormat.SRGB, data=mirrored))
-            hands = vote_with_mirror(hands, _hands(result, size), size[1])
-    finally:
-        landmarker.close()
-    return _one_per_side(hands)
+    """`detect_hands`, one `HandObservation` per side (the higher-scoring one when two carry the same
+    side)."""
+    return _one_per_side(detect_hands(image_rgb, model_path, confidence, num_hands, mirror_vote))
