@@ -18,6 +18,7 @@ COMMANDS = [
     ["demo"],
     ["process"],
     ["motion"],
+    ["hands"],
     ["caption"],
     ["episodes", "validate"],
     ["episodes", "show"],

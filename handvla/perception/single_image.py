@@ -1,7 +1,8 @@
 """The official single-image hand state estimated from one RGB image on CPU.
 
-`estimate_hand_state` returns the dict of the official ``<image stem>.npy`` (read by
-`handvla.inference.state_file.parse_state_dict`)::
+`estimate_hands` returns every hand found in the image as an `ImageHand` (2D keypoints, camera-frame
+joints, rotations); `hand_state` / `estimate_hand_state` turn them into the dict of the official
+``<image stem>.npy`` (read by `handvla.inference.state_file.parse_state_dict`), one hand per side::
 
     {"left":  {0: {"beta": (10,), "hand_pose": (15, 3, 3), "global_orient": (3, 3), "transl": (3,)}} or {},
      "right": {...} or {},
@@ -13,9 +14,10 @@ Steps, all with the CPU components of the video pipeline:
    non-mirrored images its handedness is the subject's. Each hand's side is voted with the detection
    in the horizontally mirrored image (`handvla.perception.handedness.mirror_vote`), which recovers
    hands the image alone gives the other hand's label.
-2. **Camera**: ``fov_x_deg`` when given, else `DEFAULT_FOV_X_DEG` = 60° horizontal (the static-camera
-   default of `handvla.perception.intrinsics`; single-image self-calibration is not available on CPU),
-   square pixels, principal point at the centre of the image as passed (i.e. after any EXIF transpose).
+2. **Camera**: a given ``K`` (`estimate_hands`), or ``fov_x_deg`` when given, else `DEFAULT_FOV_X_DEG`
+   = 60° horizontal (the static-camera default of `handvla.perception.intrinsics`; single-image
+   self-calibration is not available on CPU), square pixels, principal point at the centre of the image
+   as passed (i.e. after any EXIF transpose).
 3. **Depth**: the palm lift of `hand3d` with `DEFAULT_HAND_SCALE` (one frame, no temporal smoothing),
    without the video path's bone-length ray lift (`hand3d.ray_lift`: 23.5° instead of 5.8° on 0002.jpg).
    The absolute depth scales with the focal: a wrong FoV moves the hand along its ray, so its image
@@ -23,11 +25,13 @@ Steps, all with the CPU components of the video pipeline:
 4. **Rotations**: `hand3d.fit_rotations` (`solve_ik`, prior "mean", `default_skeleton`), which returns
    VITRA's stored convention for either side (for a left hand ``global_orient`` is the mirror conjugate
    ``M R M`` of the right-model rotation, as the official stores it; ``hand_pose`` right-model).
-5. **Fields**: ``transl`` = the lifted wrist (keypoint 0) in the camera frame (x right, y down,
-   z forward, metres), ``beta`` = zeros (the mean MANO shape; a monocular CPU shape estimate is not
-   better than the mean), all float32.
+5. **Fields**: ``joints_cam`` = the lifted joints (on the keypoints' pixel rays, so they project onto
+   ``keypoints_2d`` through ``K``), ``transl`` = the lifted wrist (keypoint 0) in the camera frame (x right,
+   y down, z forward, metres), ``beta`` = zeros (the mean MANO shape; a monocular CPU shape estimate is
+   not better than the mean), all float32 in the state dict. The state holds the highest-scoring hand of
+   each side (`estimate_hands` keeps every hand, two of one side included).
 
-No hand found raises `NoHandError`.
+`estimate_hand_state` raises `NoHandError` when no hand is found; `estimate_hands` returns ``[]``.
 
 **Measured** on the VITRA example images (reference ``.npy`` FoV, 1707x1280 after the EXIF transpose):
 0002.jpg (right hand) wrist 9.7 px from the reference's projected ``transl``, ``global_orient`` 5.8° off,
@@ -38,12 +42,15 @@ wrist crease, the reference ~3 cm down the forearm) and the hand is labelled "Ri
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from handvla.actions.layout import BETA_DIM, SIDES
-from handvla.geometry import intrinsics_from_fov
+from handvla.geometry import fov_from_focal, intrinsics_from_fov
+from handvla.hands import HandSkeleton
+from handvla.hands.sides import Side
 from handvla.perception.hand3d import (
     DEFAULT_HAND_SCALE,
     default_skeleton,
@@ -52,13 +59,95 @@ from handvla.perception.hand3d import (
     palm_depth,
 )
 from handvla.perception.intrinsics import DEFAULT_STATIC_FOV_DEG
-from handvla.perception.mediapipe_hands import detect_image
+from handvla.perception.mediapipe_hands import detect_hands
+from handvla.perception.protocols import HandObservation
 
 DEFAULT_FOV_X_DEG = DEFAULT_STATIC_FOV_DEG
 
 
 class NoHandError(ValueError):
     """No hand was detected in the image."""
+
+
+@dataclass(frozen=True)
+class ImageHand:
+    """One hand of one image in 3D (module docstring).
+
+    Attributes:
+        side: the subject's hand.
+        score: the detector's confidence in ``side``, in [0, 1].
+        keypoints_2d: ``(21, 2)`` pixels, OpenPose order.
+        joints_cam: ``(21, 3)`` metres, OpenCV camera frame, OpenPose order.
+        global_orient: ``(3, 3)`` wrist rotation in VITRA's stored convention (left: ``M R M``).
+        hand_pose: ``(15, 3, 3)`` finger rotations (right-hand MANO space for both sides).
+    """
+
+    side: Side
+    score: float
+    keypoints_2d: np.ndarray
+    joints_cam: np.ndarray
+    global_orient: np.ndarray
+    hand_pose: np.ndarray
+
+
+def check_fov(fov_x_deg: float) -> float:
+    """``fov_x_deg`` as a float; `ValueError` unless it lies within (1, 179) degrees."""
+    fov = float(fov_x_deg)
+    if not 1.0 < fov < 179.0:
+        raise ValueError(f"fov_x must be given in degrees within (1, 179), got {fov}")
+    return fov
+
+
+def lift_hand(
+    obs: HandObservation, K: np.ndarray, skeleton: HandSkeleton, hand_scale: float = DEFAULT_HAND_SCALE
+) -> ImageHand:
+    """``obs`` in 3D with the pinhole ``K`` ``(3, 3)``: palm lift, then the IK (module docstring)."""
+    q = lift_rays(obs.keypoints_2d, obs.keypoints_z, K)
+    joints = q * palm_depth(q, obs.world, hand_scale)
+    glob, pose, _ = fit_rotations(joints[None], np.ones(1, dtype=bool), obs.side, skeleton)
+    return ImageHand(obs.side, float(obs.score), np.asarray(obs.keypoints_2d, dtype=np.float64), joints,
+                     glob[0], pose[0])  # fmt: skip
+
+
+def estimate_hands(
+    image_rgb: np.ndarray,
+    K: np.ndarray,
+    model_path: str | Path | None = None,
+    confidence: float = 0.3,
+    hand_scale: float = DEFAULT_HAND_SCALE,
+) -> list[ImageHand]:
+    """Every hand in ``image_rgb`` ``(H, W, 3)`` uint8 seen through ``K`` ``(3, 3)``, best score first."""
+    image_rgb = np.asarray(image_rgb)
+    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+        raise ValueError(f"image must be (H, W, 3) RGB, got shape {image_rgb.shape}")
+    found = detect_hands(image_rgb.astype(np.uint8, copy=False), model_path, confidence)
+    skeleton = default_skeleton()
+    hands = [lift_hand(obs, K, skeleton, hand_scale) for obs in found]
+    return sorted(hands, key=lambda hand: -hand.score)
+
+
+def hand_state(hands: list[ImageHand], fov_x_deg: float) -> dict:
+    """The official single-image state dict of ``hands``: the highest-scoring hand of each side (``{}``
+    for a side without one) and ``fov_x`` in degrees."""
+    state: dict = {side: {} for side in SIDES}
+    for hand in sorted(hands, key=lambda h: -h.score):
+        if state[hand.side]:
+            continue
+        state[hand.side] = {
+            0: {
+                "beta": np.zeros(BETA_DIM, dtype=np.float32),
+                "hand_pose": hand.hand_pose.astype(np.float32),
+                "global_orient": hand.global_orient.astype(np.float32),
+                "transl": hand.joints_cam[0].astype(np.float32),
+            }
+        }
+    state["fov_x"] = check_fov(fov_x_deg)
+    return state
+
+
+def fov_x_deg_of(K: np.ndarray, width: int) -> float:
+    """The horizontal FoV in degrees of an image ``width`` pixels wide seen through ``K`` ``(3, 3)``."""
+    return float(np.degrees(fov_from_focal(float(K[0, 0]), width)))
 
 
 def estimate_hand_state(
@@ -72,30 +161,13 @@ def estimate_hand_state(
     image_rgb = np.asarray(image_rgb)
     if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
         raise ValueError(f"image must be (H, W, 3) RGB, got shape {image_rgb.shape}")
-    fov = float(DEFAULT_FOV_X_DEG if fov_x_deg is None else fov_x_deg)
-    if not 1.0 < fov < 179.0:
-        raise ValueError(f"fov_x must be given in degrees within (1, 179), got {fov}")
+    fov = check_fov(DEFAULT_FOV_X_DEG if fov_x_deg is None else fov_x_deg)
     h, w = image_rgb.shape[:2]
-    K = intrinsics_from_fov(np.radians(fov), (h, w))
-    found = detect_image(image_rgb.astype(np.uint8, copy=False), model_path, confidence)
-    if not found:
+    hands = estimate_hands(image_rgb, intrinsics_from_fov(np.radians(fov), (h, w)), model_path, confidence,
+                           hand_scale)  # fmt: skip
+    if not hands:
         raise NoHandError(
             f"no hand detected in the {w}x{h} image (MediaPipe HandLandmarker, confidence {confidence:g}); "
             "pass --state with an official <image stem>.npy state file instead"
         )
-    skeleton = default_skeleton()
-    state: dict = {side: {} for side in SIDES}
-    for side, obs in found.items():
-        q = lift_rays(obs.keypoints_2d, obs.keypoints_z, K)
-        joints = q * palm_depth(q, obs.world, hand_scale)
-        glob, pose, _ = fit_rotations(joints[None], np.ones(1, dtype=bool), side, skeleton)
-        state[side] = {
-            0: {
-                "beta": np.zeros(BETA_DIM, dtype=np.float32),
-                "hand_pose": pose[0].astype(np.float32),
-                "global_orient": glob[0].astype(np.float32),
-                "transl": joints[0].astype(np.float32),
-            }
-        }
-    state["fov_x"] = fov
-    return state
+    return hand_state(hands, fov)

@@ -1,0 +1,110 @@
+"""`label_hand_image`: the JSON record and the official state file of one image."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hand_model import needs_model
+from PIL import Image
+
+from handvla.episodes.npy_io import decode_episode_bytes
+from handvla.geometry import geodesic_angle, intrinsics_matrix, project
+from handvla.hands.sides import MIRROR_X
+from handvla.inference.image_hands import image_camera, label_hand_image
+from handvla.inference.state_file import DEFAULT_FOV_X_DEG, ImageFileError, load_image, read_state_file
+
+SHARED = Path(__file__).resolve().parents[3] / "shared" / "data"
+
+
+def _shared(relpath: str) -> Path:
+    path = SHARED / relpath
+    if not path.exists():
+        pytest.skip(f"test data {path} is absent (it lives in ../shared/data, never in the repo)")
+    return path
+
+
+def test_camera_default_fov_given_fov_and_scaled_intrinsics():
+    K, maps = image_camera((480, 640))
+    assert maps is None and K[0, 2] == 320.0 and K[1, 2] == 240.0
+    assert np.degrees(2 * np.arctan(320.0 / K[0, 0])) == pytest.approx(DEFAULT_FOV_X_DEG)
+    K90, _ = image_camera((480, 640), fov_deg=90.0)
+    assert K90[0, 0] == pytest.approx(320.0)
+    # a K calibrated at 1280x960 (principal point at its centre) is scaled to the image
+    K_file, _ = image_camera((480, 640), intrinsics=intrinsics_matrix(1000.0, 1000.0, 640.0, 480.0))
+    np.testing.assert_allclose(K_file, intrinsics_matrix(500.0, 500.0, 320.0, 240.0))
+    with pytest.raises(ValueError, match="not both"):
+        image_camera((480, 640), fov_deg=60.0, intrinsics=K_file)
+    with pytest.raises(ValueError, match="within"):
+        image_camera((480, 640), fov_deg=200.0)
+
+
+def test_unreadable_image_names_it(tmp_path):
+    bad = tmp_path / "broken.jpg"
+    bad.write_bytes(b"not an image")
+    with pytest.raises(ImageFileError, match=r"broken\.jpg"):
+        label_hand_image(bad, tmp_path / "out")
+
+
+@needs_model
+def test_image_without_hands(tmp_path):
+    path = tmp_path / "wall.png"
+    Image.fromarray(np.full((120, 200, 3), 128, dtype=np.uint8)).save(path)
+    result = label_hand_image(path, tmp_path / "out", fov_deg=70.0)
+    record = json.loads(result.json_path.read_text())
+    assert record["hands"] == [] and (record["image"], record["width"], record["height"]) == (
+        "wall.png",
+        200,
+        120,
+    )
+    np.testing.assert_allclose(record["K"], result.K)
+    state = decode_episode_bytes(result.state_path.read_bytes(), result.state_path)
+    assert state == {"left": {}, "right": {}, "fov_x": pytest.approx(70.0)}
+
+
+@needs_model
+def test_example_image_record_matches_its_state_file(tmp_path):
+    image = _shared("vitra_example/images/0002.jpg")
+    ref = decode_episode_bytes(_shared("vitra_example/images/0002.npy").read_bytes(), "0002.npy")
+    result = label_hand_image(image, tmp_path, fov_deg=ref["fov_x"])
+    record = json.loads(result.json_path.read_text())
+    assert (record["width"], record["height"]) == (1707, 1280)  # EXIF-transposed
+    hands = record["hands"]
+    assert [h["side"] for h in hands] == ["right"]
+    hand = {k: np.asarray(v) for k, v in hands[0].items() if k != "side"}
+    assert hand["keypoints_2d"].shape == (21, 2) and hand["joints_cam"].shape == (21, 3)
+    assert hand["global_orient"].shape == (3, 3) and hand["hand_pose"].shape == (15, 3, 3)
+    K = np.asarray(record["K"])
+    np.testing.assert_allclose(project(hand["joints_cam"], K), hand["keypoints_2d"], atol=0.05)
+    state = read_state_file(result.state_path)
+    assert state.hand_mask.tolist() == [False, True] and state.fov_x_deg == pytest.approx(ref["fov_x"])
+    np.testing.assert_allclose(state.hands["right"]["transl"], hand["joints_cam"][0], atol=1e-5)
+    # the official file's layout: the same keys and shapes
+    assert set(state.hands["right"]) == set(ref["right"][0])
+    # the wrist lands near the reference's (its wrist sits further down the forearm: see test_single_image)
+    wrist_px = np.linalg.norm(project(hand["joints_cam"][0], K) - project(ref["right"][0]["transl"], K))
+    assert wrist_px < 30.0
+
+
+@needs_model
+def test_mirrored_example_image_gives_the_stored_left_hand(tmp_path):
+    """The mirror image of the right hand of 0002.jpg is a left hand whose stored root is the mirror
+    conjugate M R M of the right hand's and whose finger pose is the right hand's (up to the detector's
+    differences between the two views)."""
+    src = _shared("vitra_example/images/0002.jpg")
+    image, _ = load_image(src)
+    mirrored = tmp_path / "0002_mirrored.png"
+    Image.fromarray(np.asarray(image)[:, ::-1]).save(mirrored)
+    right = label_hand_image(src, tmp_path / "a").hands
+    left = label_hand_image(mirrored, tmp_path / "b").hands
+    assert [h.side for h in right] == ["right"] and [h.side for h in left] == ["left"]
+    root = float(
+        np.degrees(geodesic_angle(left[0].global_orient, MIRROR_X @ right[0].global_orient @ MIRROR_X))
+    )
+    unmirrored_root = float(np.degrees(geodesic_angle(left[0].global_orient, right[0].global_orient)))
+    fingers = np.degrees(geodesic_angle(left[0].hand_pose, right[0].hand_pose))
+    assert root < 10.0 < unmirrored_root
+    assert float(np.median(fingers)) < 10.0
+    np.testing.assert_allclose(left[0].joints_cam[:, 0], -right[0].joints_cam[:, 0], atol=0.03)
