@@ -1,0 +1,292 @@
+"""Single-image hands on annotated images: detection recall, sides, 2D and 3D error, false hands.
+
+    .venv/bin/python benchmarks/hand_images.py [--data ../shared/data] [--confidence 0.3] [--per-hand]
+
+Runs the path of ``handvla hands`` (`handvla.perception.single_image.estimate_hands`) on
+
+* ``hand_images/interhand2.6m``: studio frames with 3D joints and cameras (true ``K``; 42 joints per
+  image, right 0-20 and left 21-41, each hand thumb tip->base ... pinky tip->base, wrist last);
+* ``hand_images/freihand`` (right hands) and ``hand_images/onehand10k`` (side not annotated): COCO-style
+  21 2D keypoints in OpenPose order with a visibility flag, no camera (the default FoV is used);
+* ``vitra_example/images`` with their state files (``fov_x`` gives ``K``): the reference hand's 21 joints
+  are the default skeleton's forward kinematics of the file's ``global_orient`` / ``hand_pose`` at its
+  ``transl`` (no MANO model here), so only its wrist and rotation are compared in 3D.
+
+Per annotated hand: **detected** when a found hand's 2D wrist and four finger MCPs (keypoints 0, 5, 9,
+13, 17) all lie inside the box of the annotated keypoints (COCO sources: the annotated bbox) grown by
+25 % about its centre; annotated and found hands are paired one to one (Hungarian on the mean keypoint
+distance among the pairs that pass). Of the detected: **side** correct (where the source annotates it),
+**2D error / size** (mean pixel distance over the visible annotated keypoints over the square root of
+the box area), and with the true ``K``: **root-relative** 21-joint error (mm, no rotation alignment) and
+**wrist depth** error (% of the true depth). VITRA: **wrist rotation** error (degrees, stored
+convention). A found hand paired with no annotated hand is a **false hand**. Figures are medians over
+hands per source; the last line pools all sources.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from handvla.episodes.npy_io import decode_episode_bytes
+from handvla.geometry import geodesic_angle, intrinsics_from_fov, intrinsics_matrix, project
+from handvla.inference.state_file import load_image
+from handvla.perception.hand3d import default_skeleton
+from handvla.perception.single_image import DEFAULT_FOV_X_DEG, ImageHand, estimate_hands
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+CHECK_JOINTS = (0, 5, 9, 13, 17)  # wrist and the four finger MCPs (OpenPose order)
+BOX_GROWTH = 1.25
+SOURCES = ("interhand2.6m", "freihand", "onehand10k", "vitra_example")
+
+
+@dataclass
+class TrueHand:
+    """One annotated hand: ``keypoints_2d (21, 2)`` px, ``visible (21,)``, ``box (4,)`` x0 y0 x1 y1,
+    ``side`` (None when not annotated), ``joints_cam (21, 3)`` m (None without 3D), ``global_orient``
+    (3, 3) (VITRA only)."""
+
+    keypoints_2d: np.ndarray
+    visible: np.ndarray
+    box: np.ndarray
+    side: str | None = None
+    joints_cam: np.ndarray | None = None
+    global_orient: np.ndarray | None = None
+
+
+@dataclass
+class TrueImage:
+    source: str
+    path: Path
+    K: np.ndarray | None
+    hands: list[TrueHand] = field(default_factory=list)
+    joints_3d: bool = False  # whether the root-relative joint error is meaningful
+
+
+def _points_box(points: np.ndarray) -> np.ndarray:
+    return np.concatenate([points.min(0), points.max(0)])
+
+
+def _interhand_to_openpose(joints: np.ndarray) -> np.ndarray:
+    """InterHand's per-hand order (each finger tip->base, thumb first, wrist last) -> OpenPose."""
+    order = [20] + [4 * f + 3 - k for f in range(5) for k in range(4)]
+    return joints[order]
+
+
+def interhand(root: Path) -> list[TrueImage]:
+    data = json.loads((root / "test_interhand2.6m_data.json").read_text())
+    cameras = json.loads((root / "test_interhand2.6m_camera.json").read_text())
+    joints = json.loads((root / "test_interhand2.6m_joint_3d.json").read_text())
+    out = []
+    for info in data["images"]:
+        capture, cam, frame = str(info["capture"]), info["camera"], str(info["frame_idx"])
+        c = cameras[capture]
+        R = np.asarray(c["camrot"][cam], dtype=np.float64)
+        centre = np.asarray(c["campos"][cam], dtype=np.float64)
+        K = intrinsics_matrix(*c["focal"][cam], *c["princpt"][cam])
+        record = joints[capture][frame]
+        world = np.asarray(record["world_coord"], dtype=np.float64)
+        valid = np.asarray(record["joint_valid"], dtype=bool).reshape(-1)
+        image = TrueImage("interhand2.6m", root / info["file_name"], K, joints_3d=True)
+        for side, first in (("right", 0), ("left", 21)):
+            ok = valid[first : first + 21]
+            if not ok.all():
+                continue
+            cam_joints = _interhand_to_openpose((world[first : first + 21] - centre) @ R.T) / 1000.0
+            uv = project(cam_joints, K)
+            image.hands.append(TrueHand(uv, np.ones(21, bool), _points_box(uv), side, cam_joints))
+        out.append(image)
+    return out
+
+
+def coco(root: Path, annotation: str, source: str, side: str | None) -> list[TrueImage]:
+    data = json.loads((root / annotation).read_text())
+    images = {info["id"]: TrueImage(source, root / info["file_name"], None) for info in data["images"]}
+    for ann in data["annotations"]:
+        kp = np.asarray(ann["keypoints"], dtype=np.float64).reshape(21, 3)
+        visible = kp[:, 2] > 0
+        if not visible.any():
+            continue
+        x, y, w, h = ann["bbox"]
+        images[ann["image_id"]].hands.append(
+            TrueHand(kp[:, :2], visible, np.array([x, y, x + w, y + h]), side)
+        )
+    return list(images.values())
+
+
+def vitra_examples(root: Path) -> list[TrueImage]:
+    skeleton = default_skeleton()
+    out = []
+    for state_path in sorted(root.glob("*.npy")):
+        image_path = next(p for p in sorted(root.glob(f"{state_path.stem}.*")) if p.suffix != ".npy")
+        state = decode_episode_bytes(state_path.read_bytes(), state_path)
+        image, _ = load_image(image_path)
+        K = intrinsics_from_fov(np.radians(float(state["fov_x"])), (image.height, image.width))
+        true = TrueImage("vitra_example", image_path, K)
+        for side in ("left", "right"):
+            if not state[side]:
+                continue
+            hand = state[side][0]
+            glob = np.asarray(hand["global_orient"], dtype=np.float64)
+            pose = np.asarray(hand["hand_pose"], dtype=np.float64)
+            wrist = np.asarray(hand["transl"], dtype=np.float64)
+            joints = skeleton.forward(glob[None], pose[None], wrist[None], side=side)[0]
+            uv = project(joints, K)
+            true.hands.append(TrueHand(uv, np.ones(21, bool), _points_box(uv), side, joints, glob))
+        out.append(true)
+    return out
+
+
+def load_sources(data: Path) -> list[TrueImage]:
+    images = []
+    hand_images = data / "hand_images"
+    if (hand_images / "interhand2.6m").is_dir():
+        images += interhand(hand_images / "interhand2.6m")
+    if (hand_images / "freihand").is_dir():
+        images += coco(hand_images / "freihand", "test_freihand.json", "freihand", "right")
+    if (hand_images / "onehand10k").is_dir():
+        images += coco(hand_images / "onehand10k", "test_onehand10k.json", "onehand10k", None)
+    if (data / "vitra_example" / "images").is_dir():
+        images += vitra_examples(data / "vitra_example" / "images")
+    return images
+
+
+def _grown(box: np.ndarray) -> np.ndarray:
+    centre, half = (box[:2] + box[2:]) / 2, (box[2:] - box[:2]) / 2 * BOX_GROWTH
+    return np.concatenate([centre - half, centre + half])
+
+
+def passes(found: ImageHand, true: TrueHand) -> bool:
+    """Whether ``found``'s wrist and MCPs lie inside ``true``'s box grown by `BOX_GROWTH`."""
+    box = _grown(true.box)
+    pts = found.keypoints_2d[list(CHECK_JOINTS)]
+    return bool(np.all((pts >= box[:2]) & (pts <= box[2:])))
+
+
+def pair(found: list[ImageHand], true: list[TrueHand]) -> list[tuple[int, int]]:
+    """One-to-one (found, true) pairs among those that `passes`, by least mean keypoint distance."""
+    if not found or not true:
+        return []
+    cost = np.full((len(found), len(true)), 1e9)
+    for i, f in enumerate(found):
+        for j, t in enumerate(true):
+            if passes(f, t):
+                cost[i, j] = np.linalg.norm(f.keypoints_2d - t.keypoints_2d, axis=1)[t.visible].mean()
+    rows, cols = linear_sum_assignment(cost)
+    return [(int(i), int(j)) for i, j in zip(rows, cols, strict=True) if cost[i, j] < 1e9]
+
+
+@dataclass
+class HandResult:
+    source: str
+    image: str
+    side: str | None
+    detected: bool
+    side_ok: bool | None = None
+    err_2d: float | None = None
+    root_mm: float | None = None
+    depth_pct: float | None = None
+    rot_deg: float | None = None
+
+
+def evaluate(image: TrueImage, found: list[ImageHand]) -> tuple[list[HandResult], int]:
+    """Per annotated hand results and the number of false hands of one image."""
+    pairs = dict((j, i) for i, j in pair(found, image.hands))
+    results = []
+    for j, true in enumerate(image.hands):
+        res = HandResult(image.source, image.path.name, true.side, j in pairs)
+        if res.detected:
+            f = found[pairs[j]]
+            res.side_ok = None if true.side is None else f.side == true.side
+            x0, y0, x1, y1 = true.box
+            dist = np.linalg.norm(f.keypoints_2d - true.keypoints_2d, axis=1)[true.visible]
+            res.err_2d = float(dist.mean() / np.sqrt(max((x1 - x0) * (y1 - y0), 1.0)))
+            if true.joints_cam is not None:
+                res.depth_pct = float(
+                    100 * abs(f.joints_cam[0, 2] - true.joints_cam[0, 2]) / true.joints_cam[0, 2]
+                )
+                if image.joints_3d:
+                    rel = (f.joints_cam - f.joints_cam[0]) - (true.joints_cam - true.joints_cam[0])
+                    res.root_mm = float(1000 * np.linalg.norm(rel, axis=1).mean())
+            if true.global_orient is not None and res.side_ok:
+                res.rot_deg = float(np.degrees(geodesic_angle(f.global_orient, true.global_orient)))
+        results.append(res)
+    return results, len(found) - len(pairs)
+
+
+def _median(values: list[float | None], fmt: str) -> str:
+    vals = [v for v in values if v is not None]
+    return format(float(np.median(vals)), fmt) if vals else "n/a"
+
+
+def summary_line(name: str, hands: list[HandResult], n_images: int, false_hands: int, seconds: float) -> str:
+    det = [h for h in hands if h.detected]
+    sided = [h for h in det if h.side_ok is not None]
+    recall = 100 * len(det) / max(len(hands), 1)
+    per_image = false_hands / max(n_images, 1)
+    return (
+        f"{name:14s} {n_images:3d} img  detected {len(det):2d}/{len(hands):2d} ({recall:5.1f} %)  "
+        f"side {sum(h.side_ok for h in sided):2d}/{len(sided):2d}  "
+        f"2D err/size {_median([h.err_2d for h in det], '.3f'):>5s}  "
+        f"root-rel {_median([h.root_mm for h in det], '.1f'):>5s} mm  "
+        f"wrist depth {_median([h.depth_pct for h in det], '.1f'):>5s} %  "
+        f"wrist rot {_median([h.rot_deg for h in det], '.1f'):>5s} deg  "
+        f"false {false_hands:2d} ({per_image:.2f}/img)  {seconds / max(n_images, 1):.2f} s/img"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--data", type=Path, default=DATA)
+    parser.add_argument("--confidence", type=float, default=0.3)
+    parser.add_argument("--per-hand", action="store_true", help="also print one line per annotated hand")
+    args = parser.parse_args()
+    images = load_sources(args.data)
+    if not images:
+        raise SystemExit(f"no annotated images under {args.data}")
+    per_source: dict[str, tuple[list[HandResult], int, int, float]] = {}
+    for image in images:
+        rgb = np.asarray(load_image(image.path)[0])
+        K = (
+            image.K
+            if image.K is not None
+            else intrinsics_from_fov(np.radians(DEFAULT_FOV_X_DEG), rgb.shape[:2])
+        )
+        start = time.perf_counter()
+        found = estimate_hands(rgb, K, confidence=args.confidence)
+        seconds = time.perf_counter() - start
+        results, false = evaluate(image, found)
+        hands, n_false, n_images, total = per_source.get(image.source, ([], 0, 0, 0.0))
+        per_source[image.source] = (hands + results, n_false + false, n_images + 1, total + seconds)
+        if args.per_hand:
+            for r in results:
+                print(f"  {r.source}/{r.image} {r.side}: detected {r.detected} side_ok {r.side_ok} "
+                      f"2d {r.err_2d} root {r.root_mm} depth {r.depth_pct} rot {r.rot_deg}")  # fmt: skip
+            sides = [(f.side, round(f.score, 2)) for f in found]
+            print(f"  {image.source}/{image.path.name}: found {sides}, false {false}")
+    print(f"confidence {args.confidence:g}; medians over detected hands")
+    pooled: list[HandResult] = []
+    pooled_false = pooled_images = 0
+    pooled_time = 0.0
+    for source in SOURCES:
+        if source not in per_source:
+            continue
+        hands, false, n_images, seconds = per_source[source]
+        print(summary_line(source, hands, n_images, false, seconds))
+        pooled += hands
+        pooled_false += false
+        pooled_images += n_images
+        pooled_time += seconds
+    print(summary_line("all", pooled, pooled_images, pooled_false, pooled_time))
+
+
+if __name__ == "__main__":
+    main()
