@@ -28,7 +28,7 @@ from handvla.episodes.dataset_dir import (
 )
 from handvla.episodes.frame_index import build_frame_index
 from handvla.episodes.records import video_name_problem
-from handvla.pipeline.report import write_index
+from handvla.pipeline.report_index import write_index
 from handvla.pipeline.video_job import ProcessSettings, VideoRecord, is_done, process_video
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".mkv", ".webm", ".avi", ".m4v"}

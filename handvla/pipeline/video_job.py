@@ -30,6 +30,7 @@ from handvla.episodes.records import CAPTION_NA, CAPTION_PENDING
 from handvla.episodes.slicing import slice_episode
 from handvla.json_io import read_json
 from handvla.labeling.segment import Segment, SegmentConfig, segment_hand
+from handvla.pipeline.motion_facts import FACTS_FILE, MotionFacts, motion_facts
 
 WORK_DIR = "work"
 DONE_FILE = "done.json"
@@ -51,7 +52,9 @@ class ProcessSettings:
 
 @dataclass
 class VideoRecord:
-    """One line of ``manifest.jsonl``."""
+    """One line of ``manifest.jsonl``. A finished video also carries the fields of its
+    `handvla.pipeline.video_summary.VideoSummary` (frames, fps, camera, hands, captions, flags,
+    episode_summaries); a failed one leaves them empty."""
 
     video: str
     source: str
@@ -60,6 +63,13 @@ class VideoRecord:
     timings: dict[str, float] = field(default_factory=dict)
     error: str | None = None
     notes: list[str] = field(default_factory=list)
+    frames: int | None = None
+    fps: float | None = None
+    camera: dict[str, Any] | None = None
+    hands: dict[str, dict[str, Any]] = field(default_factory=dict)
+    captions: dict[str, int] = field(default_factory=dict)
+    flags: list[dict[str, Any]] = field(default_factory=list)
+    episode_summaries: list[dict[str, Any]] = field(default_factory=list)
 
 
 def _stage_dir(dataset: DatasetDir, video_name: str) -> Path:
@@ -80,16 +90,20 @@ def _motion_key(settings: ProcessSettings) -> dict[str, Any]:
     }
 
 
-def _motion(video: Path, work: Path, settings: ProcessSettings, timings: dict, notes: list) -> Any:
-    """The cached motion episode, unless it was made with other motion settings (then it is redone
-    and the later stages' caches are dropped); a cache without recorded settings is kept."""
-    path, key_path = work / "motion.npy", work / MOTION_SETTINGS_FILE
+def _motion(
+    video: Path, work: Path, settings: ProcessSettings, timings: dict, notes: list
+) -> tuple[Any, MotionFacts | None]:
+    """The cached motion episode and its facts (None for a cache made before facts were recorded),
+    unless it was made with other motion settings (then it is redone and the later stages' caches are
+    dropped); a cache without recorded settings is kept."""
+    path, key_path, facts_path = work / "motion.npy", work / MOTION_SETTINGS_FILE, work / FACTS_FILE
     key = _motion_key(settings)
     if path.is_file():
         if not key_path.is_file() or read_json(key_path) == key:
-            return read_episode(path)
+            facts = MotionFacts.from_json(read_json(facts_path)) if facts_path.is_file() else None
+            return read_episode(path), facts
         notes.append("motion settings changed since the cached motion: relabelled")
-        for stale in (path, work / "segments.json", work / "captions.json"):
+        for stale in (path, facts_path, work / "segments.json", work / "captions.json"):
             stale.unlink(missing_ok=True)
     from handvla.labeling.motion import MotionOptions, label_motion
 
@@ -103,9 +117,11 @@ def _motion(video: Path, work: Path, settings: ProcessSettings, timings: dict, n
     for name, seconds in result.timings.items():
         timings[f"motion.{name}"] = seconds
     notes.extend(result.notes)
+    facts = motion_facts(result)
     write_episode(path, result.episode)
+    atomic_write_text(facts_path, json.dumps(facts.to_json()))
     atomic_write_text(key_path, json.dumps(key))
-    return result.episode
+    return result.episode, facts
 
 
 def _segments(motion: Any, fps: float, work: Path, config: SegmentConfig) -> list[Segment]:
@@ -178,7 +194,7 @@ def process_video(video: str | Path, dataset_root: str | Path, settings: Process
 
     try:
         fps = _probe(video, record.notes)
-        motion = _motion(video, work, settings, record.timings, record.notes)
+        motion, facts = _motion(video, work, settings, record.timings, record.notes)
         lap("motion")
         segments = _segments(motion, fps, work, settings.segment)
         lap("segment")
@@ -188,15 +204,16 @@ def process_video(video: str | Path, dataset_root: str | Path, settings: Process
         lap("caption")
         for stale in dataset.episodes_dir.glob(f"{dataset.name}_{name}_ep_*.npy"):
             stale.unlink()
-        statuses = []
+        written = []
         for number, segment in enumerate(sorted(segments, key=lambda s: (s.start, s.side))):
             episode = slice_episode(motion, segment.start, segment.end, segment.side)
             if captions is not None:
                 from handvla.labeling.caption.captioner import fill_episode_captions
 
                 episode = fill_episode_captions(episode, captions, failures)
-            dataset.write_episode(episode.replace(video_name=name), number)
-            statuses.append(episode.caption_status)
+            episode = episode.replace(video_name=name)
+            written.append((dataset.write_episode(episode, number).stem, episode))
+        statuses = [episode.caption_status for _, episode in written]
         lap("episodes")
         if failures:
             record.notes.append(
@@ -208,14 +225,19 @@ def process_video(video: str | Path, dataset_root: str | Path, settings: Process
                 f"{statuses.count(CAPTION_NA)} episode(s) N/A (no meaningful manipulation): dropped "
                 "(caption_status 'na', no training samples)"
             )
-        from handvla.pipeline.report import write_video_report
-
-        write_video_report(dataset, name, video, fps)
-        lap("report")
-        record.episodes = len(statuses)
-        record.status = "done"
         if not segments:
             record.notes.append("no hand segments (no hands detected, or too short)")
+        from handvla.pipeline.report import write_video_report
+        from handvla.pipeline.video_summary import summarize_video
+
+        summary = summarize_video(motion, facts, fps, written, caption_tried=bool(settings.vlm))
+        record.frames, record.fps, record.camera = summary.frames, summary.fps, summary.camera
+        record.hands, record.captions, record.flags = summary.hands, summary.captions, summary.flags
+        record.episode_summaries = summary.episode_summaries
+        record.episodes = len(written)
+        write_video_report(dataset, asdict(record), video)
+        lap("report")
+        record.status = "done"
         atomic_write_text(work / DONE_FILE, json.dumps(asdict(record)))
     except Exception as exc:  # one bad video never stops a batch
         record.error = f"{type(exc).__name__}: {exc}"

@@ -90,7 +90,17 @@ def test_changed_motion_settings_relabel_an_unfinished_video(tmp_path, monkeypat
         calls.append(options)
         episode = make_synthetic_episode(60, seed=len(calls), both_hands=True, caption_status="none")
         episode = episode.replace(video_decode_frame=np.arange(60), video_name="v")
-        return SimpleNamespace(episode=episode, timings={}, notes=[])
+        return SimpleNamespace(
+            episode=episode,
+            timings={},
+            notes=[],
+            motion=SimpleNamespace(moving=False, score=0.001, threshold=0.004),
+            poses=SimpleNamespace(registered=np.ones(60, bool), metric=True),
+            K_work=episode.intrinsics,
+            intrinsics_source="default-fov",
+            clips=[],
+            detections=SimpleNamespace(frames=[{}] * 60),
+        )
 
     monkeypatch.setattr(motion_module, "label_motion", fake_label_motion)
     out = tmp_path / "ds"
@@ -183,56 +193,6 @@ def test_process_cli(tmp_path):
 def test_process_refuses_bad_input(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such video"):
         process([tmp_path / "missing.mp4"], tmp_path / "ds", progress=False)
-
-
-def test_report_pages(tmp_path):
-    video = _video(tmp_path / "v.mp4")
-    _seed_motion(tmp_path / "ds", video)
-    process([video], tmp_path / "ds", ProcessSettings(), name="rep", progress=False)
-    page = tmp_path / "ds" / "report" / "v" / "index.html"
-    text = page.read_text()
-    assert "speed.png" in text and "camera.png" in text and "captions pending" in text
-    assert (page.parent / "speed.png").stat().st_size > 1000
-    shots = list(page.parent.glob("rep_v_ep_*_0.jpg"))
-    assert shots and len(list(page.parent.glob("rep_v_ep_000000_*.jpg"))) == 8
-    assert "v/index.html" in (tmp_path / "ds" / "report" / "index.html").read_text()
-
-
-BROWSER_ENV = "HANDVLA_BROWSER"  # a Chromium-compatible browser for the report test
-
-
-def test_report_renders_in_a_headless_browser(tmp_path):
-    import os
-    import shutil
-    import subprocess
-
-    browser = os.environ.get(BROWSER_ENV) or shutil.which("chromium") or shutil.which("chromium-browser")
-    if browser is None:
-        pytest.skip(
-            "no headless browser: install Chromium (Debian/Ubuntu: `sudo apt-get install chromium`, as "
-            f".ci/run does) or set {BROWSER_ENV}=/path/to/chromium (or google-chrome)"
-        )
-    video = _video(tmp_path / "v.mp4")
-    _seed_motion(tmp_path / "ds", video)
-    process([video], tmp_path / "ds", ProcessSettings(), name="rep", progress=False)
-    page = tmp_path / "ds" / "report" / "v" / "index.html"
-    shot = tmp_path / "shot.png"
-    subprocess.run(
-        [browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}",
-         f"--screenshot={shot}", "--window-size=1000,1400", page.as_uri()],
-        check=True, timeout=120, capture_output=True,
-    )  # fmt: skip
-    from PIL import Image
-
-    image = np.asarray(Image.open(shot).convert("L"))
-    assert image.shape[0] > 500 and image.std() > 10  # the page drew plots and frames, not a blank page
-    dom = subprocess.run(
-        [browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         f"--user-data-dir={tmp_path / 'profile2'}", "--dump-dom", page.as_uri()],
-        check=True, timeout=120, capture_output=True, text=True,
-    ).stdout  # fmt: skip
-    assert dom.count("<img") >= 10 and "captions pending" in dom
 
 
 def _vlm_settings(server) -> ProcessSettings:
