@@ -10,7 +10,9 @@ joints, rotations); `hand_state` / `estimate_hand_state` turn them into the dict
 
 Steps, all with the CPU components of the video pipeline:
 
-1. **Hands**: MediaPipe Tasks HandLandmarker in IMAGE mode (`mediapipe_hands.detect_image`); on
+1. **Hands**: MediaPipe Tasks HandLandmarker in IMAGE mode through the multi-pass search of
+   `handvla.perception.hand_search` (the full frame; when it finds fewer than two hands also the
+   mirror image, 90° rotations and zoomed tiles, each new hand verified in a crop that frames it); on
    non-mirrored images its handedness is the subject's. Each hand's side is voted with the detection
    in the horizontally mirrored image (`handvla.perception.handedness.mirror_vote`), which recovers
    hands the image alone gives the other hand's label.
@@ -58,8 +60,8 @@ from handvla.perception.hand3d import (
     lift_rays,
     palm_depth,
 )
+from handvla.perception.hand_search import search_hands
 from handvla.perception.intrinsics import DEFAULT_STATIC_FOV_DEG
-from handvla.perception.mediapipe_hands import detect_hands
 from handvla.perception.protocols import HandObservation
 
 DEFAULT_FOV_X_DEG = DEFAULT_STATIC_FOV_DEG
@@ -120,7 +122,7 @@ def estimate_hands(
     image_rgb = np.asarray(image_rgb)
     if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
         raise ValueError(f"image must be (H, W, 3) RGB, got shape {image_rgb.shape}")
-    found = detect_hands(image_rgb.astype(np.uint8, copy=False), model_path, confidence)
+    found = search_hands(image_rgb.astype(np.uint8, copy=False), model_path, confidence)
     skeleton = default_skeleton()
     hands = [lift_hand(obs, K, skeleton, hand_scale) for obs in found]
     return sorted(hands, key=lambda hand: -hand.score)

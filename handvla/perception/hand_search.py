@@ -1,0 +1,168 @@
+"""Single-image hand search beyond one palm-detector pass: tiles, rotations, the mirror image, verified.
+
+MediaPipe's palm detector sees the whole image at 192x192; it misses hands that fill the frame side on,
+hands that hold things, fists, and hands cut by the border. Its landmark model is much more robust once
+it is given a crop that holds the hand. `search_hands` therefore runs, on one RGB image:
+
+1. **the full frame** (and its mirror image for the side vote, `handvla.perception.handedness`). When
+   this finds `ENOUGH_HANDS` hands the search stops there: the cost is then that of `detect_hands`.
+2. Otherwise **extra passes**, each one landmarker call: the mirror image (when the full frame found
+   nothing, so it was not run yet), the two 90° rotations (hands entering from the bottom or the sides
+   of egocentric views are then upright), and overlapping square tiles at `TILE_SCALES` of the short
+   side with `TILE_OVERLAP` (zoomed in: a small or partly hidden hand fills more of the detector's
+   input). Every hand found is mapped back to the image's pixels.
+3. **Merge**: candidates whose keypoint boxes overlap (IoU >= `MERGE_IOU`) are one hand; a candidate
+   overlapping a full-frame hand is that hand.
+4. **Verify** each new hand with the landmark model itself: a square crop centred on its keypoint box,
+   `VERIFY_CROP` times the box's longer side, is searched again (and its mirror image, for the side
+   vote). The hand is kept when a hand is found there whose box overlaps the candidate's
+   (IoU >= `MERGE_IOU`) and whose side the crop and its mirror image agree on (voted probability >=
+   `VERIFY_SIDE_SCORE`: the views of a real hand agree, those of hand-like texture, a face or a printed
+   photo, need not), and that re-detection, fitted in a crop that frames the hand, replaces the
+   candidate. A candidate the model does not find again when it is framed is dropped, and so is one that
+   is a piece of a hand already kept (half of its box inside that hand's, less than `PART_SIZE` of its
+   size: a finger read as a small hand). This is what keeps the extra passes from inventing hands, and
+   why they may look for candidates at a lower confidence (`CANDIDATE_CONFIDENCE`) than the one the
+   full frame and the verification use.
+
+Cost per image, in landmarker calls (each one palm detection plus one landmark pass per hand, about as
+fast as a full-frame call on these input sizes, since MediaPipe resizes every input): 1-2 when the
+full frame finds enough hands; otherwise 2 + 2 rotations + the tiles (``ceil`` of the tile count per
+scale along each side, about 3x3 + 2x2 on a 4:3 image) + 2 per merged candidate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from handvla.perception.handedness import box_iou, mirror_vote, unmirror
+from handvla.perception.mediapipe_hands import open_landmarker, run_landmarker
+from handvla.perception.protocols import HandObservation
+
+ENOUGH_HANDS = 2
+TILE_SCALES = (0.75, 0.5)
+TILE_OVERLAP = 0.5
+MERGE_IOU = 0.3
+VERIFY_CROP = 2.0
+CANDIDATE_CONFIDENCE = 0.1
+PART_SIZE = 0.5
+VERIFY_SIDE_SCORE = 0.8
+
+
+def _shifted(obs: HandObservation, dx: float, dy: float) -> HandObservation:
+    return replace(obs, keypoints_2d=obs.keypoints_2d + np.array([dx, dy]))
+
+
+def _unrotated(obs: HandObservation, quarter_turns: int, size: tuple[int, int]) -> HandObservation:
+    """A hand found in ``np.rot90(image, quarter_turns)`` (1: counter-clockwise, 3: clockwise), in the
+    pixels of ``image`` of ``size = (height, width)``."""
+    h, w = size
+    x, y = obs.keypoints_2d[:, 0], obs.keypoints_2d[:, 1]
+    back = np.stack([w - y, x], axis=1) if quarter_turns == 1 else np.stack([y, h - x], axis=1)
+    return replace(obs, keypoints_2d=back)
+
+
+def _voted(landmarker, image: np.ndarray) -> list[HandObservation]:
+    """Hands of ``image`` with their sides voted with its mirror image."""
+    hands = run_landmarker(landmarker, image)
+    if hands:
+        mirrored = run_landmarker(landmarker, np.ascontiguousarray(image[:, ::-1]))
+        hands = mirror_vote(hands, mirrored, image.shape[1])
+    return hands
+
+
+def tile_windows(
+    size: tuple[int, int], scale: float, overlap: float = TILE_OVERLAP
+) -> list[tuple[int, int, int]]:
+    """Square tiles ``(x0, y0, side)`` of ``scale`` times the short side of an image of ``(height, width)``,
+    stepping by ``(1 - overlap)`` of a tile and ending flush with the right and bottom borders."""
+    h, w = size
+    side = max(1, int(round(min(h, w) * scale)))
+    step = max(1, int(round(side * (1.0 - overlap))))
+
+    def starts(length: int) -> list[int]:
+        last = max(length - side, 0)
+        return sorted({*range(0, last + 1, step), last})
+
+    return [(x, y, side) for y in starts(h) for x in starts(w)]
+
+
+def _crop(image: np.ndarray, x0: int, y0: int, side: int) -> np.ndarray:
+    """The ``side``-pixel square at ``(x0, y0)``, zero-padded where it leaves the image."""
+    h, w = image.shape[:2]
+    out = np.zeros((side, side, 3), dtype=np.uint8)
+    xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + side, w), min(y0 + side, h)
+    if xb > xa and yb > ya:
+        out[ya - y0 : yb - y0, xa - x0 : xb - x0] = image[ya:yb, xa:xb]
+    return out
+
+
+def _verify(landmarker, image: np.ndarray, candidate: HandObservation) -> HandObservation | None:
+    """The candidate found again in a crop framing it (module docstring, step 4), or None."""
+    lo, hi = candidate.keypoints_2d.min(0), candidate.keypoints_2d.max(0)
+    side = int(np.ceil(VERIFY_CROP * max(float((hi - lo).max()), 8.0)))
+    x0, y0 = (np.round((lo + hi) / 2.0) - side // 2).astype(int)
+    found = [_shifted(h, x0, y0) for h in _voted(landmarker, _crop(image, int(x0), int(y0), side))]
+    ious = [box_iou(h.keypoints_2d, candidate.keypoints_2d) for h in found]
+    if not ious or max(ious) < MERGE_IOU:
+        return None
+    best = found[int(np.argmax(ious))]
+    return best if best.score >= VERIFY_SIDE_SCORE else None
+
+
+def _overlaps(obs: HandObservation, hands: list[HandObservation]) -> bool:
+    return any(box_iou(obs.keypoints_2d, h.keypoints_2d) >= MERGE_IOU for h in hands)
+
+
+def _part_of(obs: HandObservation, hands: list[HandObservation]) -> bool:
+    """Whether ``obs`` is a piece of one of ``hands`` (module docstring, step 4): at least half of its
+    keypoint box inside that hand's, and its longer side under `PART_SIZE` of that hand's."""
+    lo, hi = obs.keypoints_2d.min(0), obs.keypoints_2d.max(0)
+    area = max(float(np.prod(hi - lo)), 1e-9)
+    for hand in hands:
+        hlo, hhi = hand.keypoints_2d.min(0), hand.keypoints_2d.max(0)
+        inside = float(np.prod(np.clip(np.minimum(hi, hhi) - np.maximum(lo, hlo), 0.0, None))) / area
+        if inside >= 0.5 and (hi - lo).max() < PART_SIZE * (hhi - hlo).max():
+            return True
+    return False
+
+
+def search_hands(
+    image_rgb: np.ndarray, model_path: str | Path | None = None, confidence: float = 0.3
+) -> list[HandObservation]:
+    """Every hand of one RGB ``(H, W, 3)`` uint8 image, two of one side included (module docstring);
+    pixels of that image."""
+    image = np.ascontiguousarray(image_rgb, dtype=np.uint8)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image must be (H, W, 3) RGB, got shape {image.shape}")
+    size = image.shape[:2]
+    with (
+        open_landmarker(model_path, confidence, num_hands=ENOUGH_HANDS) as landmarker,
+        open_landmarker(model_path, min(confidence, CANDIDATE_CONFIDENCE), num_hands=ENOUGH_HANDS) as seeker,
+    ):
+        hands = _voted(landmarker, image)
+        if len(hands) >= ENOUGH_HANDS:
+            return hands
+        candidates: list[HandObservation] = []
+        if not hands:
+            mirrored = run_landmarker(seeker, np.ascontiguousarray(image[:, ::-1]))
+            candidates += [unmirror(h, size[1]) for h in mirrored]
+        for turns in (1, 3):
+            rotated = np.ascontiguousarray(np.rot90(image, turns))
+            candidates += [_unrotated(h, turns, size) for h in run_landmarker(seeker, rotated)]
+        for scale in TILE_SCALES:
+            for x0, y0, side in tile_windows(size, scale):
+                tile = np.ascontiguousarray(image[y0 : y0 + side, x0 : x0 + side])
+                candidates += [_shifted(h, x0, y0) for h in run_landmarker(seeker, tile)]
+        merged: list[HandObservation] = []
+        for candidate in sorted(candidates, key=lambda h: -h.score):
+            if not _overlaps(candidate, hands + merged):
+                merged.append(candidate)
+        for candidate in merged:
+            verified = _verify(landmarker, image, candidate)
+            if verified is not None and not _overlaps(verified, hands) and not _part_of(verified, hands):
+                hands.append(verified)
+    return hands
