@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 
 from handvla.cli.common import clean_errors
+from handvla.cli.model_options import DEFAULT_DEVICE, DEFAULT_DTYPE, Device, Dtype
 
 eval_app = typer.Typer(no_args_is_help=True, add_completion=False, help="Held-out prediction metrics.")
 bench_app = typer.Typer(no_args_is_help=True, add_completion=False, help="Benchmarks.")
@@ -38,6 +39,8 @@ def eval_offline(
     samples: Annotated[int, typer.Option(min=1, help="Chunks predicted per observation (K).")] = 4,
     seed: Annotated[int, typer.Option(help="Seed of the subset and the sampling noise.")] = 0,
     mano: Annotated[Path | None, typer.Option(help=MANO_HELP)] = None,
+    device: Device = DEFAULT_DEVICE,
+    dtype: Dtype = DEFAULT_DTYPE,
 ) -> None:
     """ADE / FDE, wrist rotation, finger angle and fingertip errors (best-of-K and mean-over-K)."""
     from handvla.data.sources import open_sources
@@ -52,7 +55,7 @@ def eval_offline(
 
             validation = read_split(split)
         sources = [s for path in data for s in open_sources(path)]
-        predictor = Predictor.from_pretrained(model)
+        predictor = Predictor.from_pretrained(model, device=device, dtype=dtype)
         results = evaluate_offline(
             predictor, sources, KeypointModel(mano), validation, max_samples, samples, seed
         )
@@ -80,6 +83,8 @@ def bench_grasp(
     samples: Annotated[int, typer.Option(min=1, help="Chunks per item (the paper: 4).")] = 4,
     seed: Annotated[int, typer.Option(help="Seed of the sampling noise.")] = 0,
     mano: Annotated[Path | None, typer.Option(help=MANO_HELP)] = None,
+    device: Device = DEFAULT_DEVICE,
+    dtype: Dtype = DEFAULT_DTYPE,
 ) -> None:
     """The paper's grasp metric: min fingertip-object distance per chunk, mean / median over items."""
     from handvla.eval.grasp_bench import run_grasp_benchmark, validate_benchmark
@@ -90,9 +95,8 @@ def bench_grasp(
         problems = validate_benchmark(bench)
         if problems:
             raise ValueError("invalid benchmark items:\n  " + "\n  ".join(problems))
-        results = run_grasp_benchmark(
-            Predictor.from_pretrained(model), bench, KeypointModel(mano), samples, seed
-        )
+        predictor = Predictor.from_pretrained(model, device=device, dtype=dtype)
+        results = run_grasp_benchmark(predictor, bench, KeypointModel(mano), samples, seed)
         results["model"] = str(model)
         results["bench"] = str(bench)
         _write(out, results)

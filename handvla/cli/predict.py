@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from handvla.cli.common import EXIT_ERROR, Verbose, apply_verbose, clean_errors
+from handvla.cli.model_options import DEFAULT_DEVICE, DEFAULT_DTYPE, Device, Dtype
 
 
 def predict(
@@ -48,12 +49,15 @@ def predict(
     ] = None,
     fps: Annotated[float, typer.Option(help="Frame rate of the MP4.")] = 8.0,
     video: Annotated[bool, typer.Option(help="Write trajectories.mp4.")] = True,
+    device: Device = DEFAULT_DEVICE,
+    dtype: Dtype = DEFAULT_DTYPE,
     verbose: Verbose = False,
 ) -> None:
     """Predict K chunks, integrate them into 17 camera-frame poses per hand, write NPZ, JSON, PNG, MP4."""
     apply_verbose(verbose)
     from handvla.inference.predictor import Predictor, check_samples
     from handvla.inference.single_image import predict_single_image, prepare_single_image
+    from handvla.model.devices import resolve
 
     if hands not in ("auto", "left", "right", "both"):
         typer.echo(f"error: --hands must be auto, left, right or both, got {hands!r}", err=True)
@@ -61,11 +65,14 @@ def predict(
     with clean_errors():
         # every input is checked before the model loads (seconds for a 3B model)
         check_samples(samples)
+        target, precision = resolve(device, dtype)
         inputs = prepare_single_image(
             image, instruction, state_path=state, state_from_estimate=state_from_image, fov_deg=fov_deg,
             hands=hands, mano_path=mano,
         )  # fmt: skip
-        predictor = Predictor.from_pretrained(model, num_ddim_steps=ddim_steps, cfg_scale=cfg_scale)
+        predictor = Predictor.from_pretrained(
+            model, device=target, dtype=precision, num_ddim_steps=ddim_steps, cfg_scale=cfg_scale
+        )
         result = predict_single_image(
             predictor, inputs, out, samples=samples, seed=seed, fps=fps, video=video
         )

@@ -11,6 +11,7 @@ from typing import Annotated
 import typer
 
 from handvla.cli.common import clean_errors, secret_option
+from handvla.cli.model_options import DEFAULT_DEVICE, DEFAULT_DTYPE, Device, Dtype
 from handvla.inference.limits import (
     DEFAULT_IDLE_TIMEOUT_S,
     DEFAULT_MAX_INFLIGHT_BYTES,
@@ -67,6 +68,8 @@ def serve(
             help="Reply one chunk (16, D) instead of (samples, 16, D), for openpi's ActionChunkBroker.",
         ),
     ] = False,
+    device: Device = DEFAULT_DEVICE,
+    dtype: Dtype = DEFAULT_DTYPE,
 ) -> None:
     """Serve a model over openpi's websocket + msgpack-numpy protocol (GET /healthz for liveness)."""
     from handvla.inference.predictor import Predictor
@@ -76,8 +79,9 @@ def serve(
     with clean_errors():
         token = secret_option(token, token_file, "token") or os.environ.get(TOKEN_ENV) or None
         predictor = Predictor.from_pretrained(
-            model, robot_statistics=robot_statistics, num_ddim_steps=ddim_steps, cfg_scale=cfg_scale
-        )
+            model, robot_statistics=robot_statistics, device=device, dtype=dtype,
+            num_ddim_steps=ddim_steps, cfg_scale=cfg_scale,
+        )  # fmt: skip
         config = ServerConfig(
             host=host,
             port=port,
@@ -92,7 +96,11 @@ def serve(
         server = PolicyServer(predictor, config)
     if host not in ("127.0.0.1", "localhost", "::1") and token is None:
         typer.echo(f"warning: serving on {host} without a token", err=True)
-    typer.echo(f"serving {model} on ws://{host}:{port} (state dims {predictor.state_dims})", err=True)
+    typer.echo(
+        f"serving {model} on ws://{host}:{port} (state dims {predictor.state_dims}, "
+        f"{predictor.model.device}, {str(predictor.model.dtype).removeprefix('torch.')})",
+        err=True,
+    )
     try:
         asyncio.run(server.serve_forever())
     except KeyboardInterrupt:

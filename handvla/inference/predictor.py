@@ -202,12 +202,21 @@ class Predictor:
 
     @classmethod
     def from_pretrained(
-        cls, directory: str | Path, robot_statistics: str | Path | Statistics | None = None, **kwargs: Any
+        cls,
+        directory: str | Path,
+        robot_statistics: str | Path | Statistics | None = None,
+        *,
+        device: Any = "cpu",
+        dtype: Any = "float32",
+        **kwargs: Any,
     ) -> Predictor:
-        """The model directory's model and statistics (`handvla.model.VLA.from_pretrained`)."""
+        """The model directory's model and statistics, loaded on ``device`` (``cpu``, ``auto``,
+        ``cuda``, ``cuda:N`` or a ``torch.device``) with the backbone in ``dtype`` (``float32``,
+        ``bfloat16``, ``float16`` or a ``torch.dtype``); `handvla.model.VLA.from_pretrained` says
+        which parts stay float32."""
         from handvla.model.vla import VLA
 
-        model = VLA.from_pretrained(directory)
+        model = VLA.from_pretrained(directory, device=device, dtype=dtype)
         if isinstance(robot_statistics, (str, Path)):
             robot_statistics = Statistics.load(robot_statistics, kind="robot")
         return cls(model, model.statistics, robot_statistics, **kwargs)

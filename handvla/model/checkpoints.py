@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_model
+from safetensors.torch import save_file
 from torch import Tensor
 from transformers import PaliGemmaConfig
 
@@ -37,9 +37,16 @@ from handvla.model.action_expert import (
     config_from_state_dict,
     strip_official_prefix,
 )
+from handvla.model.devices import out_of_memory_error, resolve
 from handvla.model.key_layout import paligemma_447_to_v5
+from handvla.model.lean_loading import (
+    WeightsMismatch,
+    describe_mismatch,
+    load_safetensors_into,
+    parameters_on_meta,
+)
 from handvla.model.tiny_backbone import TinyPaliGemmaSpec, build_tiny_backbone_dir, load_processor
-from handvla.model.vla import VLA, VLAConfig
+from handvla.model.vla import VLA, VLAConfig, part_dtype
 
 FORMAT = "handvla-vla"
 FORMAT_VERSION = 1
@@ -55,58 +62,57 @@ class CheckpointError(ValueError):
     """A model directory or checkpoint that does not fit; the message names the path."""
 
 
-def _diff(expected: Mapping[str, Tensor], given: Mapping[str, Tensor], limit: int = 15) -> str:
-    missing = sorted(set(expected) - set(given))
-    unexpected = sorted(set(given) - set(expected))
-    shapes = [
-        f"{k}: checkpoint {tuple(given[k].shape)} vs model {tuple(expected[k].shape)}"
-        for k in sorted(set(expected) & set(given))
-        if tuple(given[k].shape) != tuple(expected[k].shape)
-    ]
-    parts = []
-    for title, rows in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", shapes)):
-        if rows:
-            shown = "\n    ".join(rows[:limit]) + (
-                f"\n    ... and {len(rows) - limit} more" if len(rows) > limit else ""
-            )
-            parts.append(f"  {title} ({len(rows)}):\n    {shown}")
-    return "\n".join(parts)
-
-
 def load_weights_strict(model: VLA, state_dict: Mapping[str, Tensor], source: str | Path) -> None:
     """Load every weight of ``model`` from ``state_dict`` or raise with a readable key diff."""
     state_dict = dict(state_dict)
     for key, twin in ((TIED_KEY, EMBED_KEY), (EMBED_KEY, TIED_KEY)):  # tied: files may hold one name
         if key not in state_dict and twin in state_dict:
             state_dict[key] = state_dict[twin]
-    expected = model.state_dict()
-    problems = _diff(expected, state_dict)
+    expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    problems = describe_mismatch(expected, {k: tuple(v.shape) for k, v in state_dict.items()})
     if problems:
         raise CheckpointError(f"{source}: the weights do not fit the model:\n{problems}")
     model.load_state_dict(state_dict, strict=True)
 
 
 def write_model_dir(model: VLA, directory: str | Path) -> Path:
-    """Write ``model`` and ``model.statistics`` (when not None) as a self-contained model directory.
+    """Write ``model`` and ``model.statistics`` (when not None) as a self-contained model directory
+    (`write_model_files` with the model's own state dict). `VLA.save_pretrained` is the public entry
+    point."""
+    return write_model_files(directory, model.config, model.state_dict(), model.processor, model.statistics)
+
+
+def write_model_files(
+    directory: str | Path,
+    config: VLAConfig,
+    state_dict: Mapping[str, Tensor],
+    processor: Any | None = None,
+    statistics: Statistics | None = None,
+) -> Path:
+    """Write a model directory from a config and a full state dict, without a model: what FSDP
+    training gathers on rank 0 is written as it is. The tied ``lm_head`` is stored once, as the
+    embedding table (`read_model_dir` and `load_weights_strict` accept either name).
 
     Atomic: everything goes into a hidden sibling directory first, which then replaces ``directory``.
     That directory is created with mode ``0o777`` less the user's umask (not ``tempfile``'s private
     ``0o700``), like every file in it, so a model directory is as readable as any other output.
-    `VLA.save_pretrained` is the public entry point.
     """
     directory = Path(directory)
     directory.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in state_dict.items()}
+    if TIED_KEY in tensors and EMBED_KEY in tensors:
+        del tensors[TIED_KEY]
     tmp = temporary_sibling(directory)
     tmp.mkdir()
     try:
-        meta = {"format": FORMAT, "format_version": FORMAT_VERSION, "model": model.config.to_dict()}
+        meta = {"format": FORMAT, "format_version": FORMAT_VERSION, "model": config.to_dict()}
         (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=1))
-        save_model(model, str(tmp / WEIGHTS_FILE))
+        save_file(tensors, str(tmp / WEIGHTS_FILE))
         (tmp / WEIGHTS_FILE).chmod(0o666 & ~current_umask())  # safetensors writes 0o600
-        if model.statistics is not None:
-            model.statistics.save(tmp / STATISTICS_FILE)
-        if model.processor is not None:
-            model.processor.save_pretrained(str(tmp / PROCESSOR_DIR))
+        if statistics is not None:
+            statistics.save(tmp / STATISTICS_FILE)
+        if processor is not None:
+            processor.save_pretrained(str(tmp / PROCESSOR_DIR))
         if directory.exists():
             shutil.rmtree(directory)
         tmp.rename(directory)
@@ -134,18 +140,31 @@ def read_config(directory: str | Path) -> VLAConfig:
         raise CheckpointError(f"{path}: bad model config ({exc})") from None
 
 
-def read_model_dir(directory: str | Path) -> VLA:
-    """Load a model directory: the model in eval mode, with ``model.statistics`` read from
-    ``statistics.json`` (None when the directory has none). `VLA.from_pretrained` is the public
-    entry point."""
+def read_model_dir(
+    directory: str | Path,
+    device: str | torch.device | None = "cpu",
+    dtype: str | torch.dtype | None = "float32",
+) -> VLA:
+    """Load a model directory on ``device`` in ``dtype`` (`handvla.model.devices`; the parts of
+    `handvla.model.vla.FLOAT32_PARTS` stay float32): the model in eval mode, with ``model.statistics``
+    read from ``statistics.json`` (None when the directory has none). The model is built with its
+    parameters on ``meta`` and filled tensor by tensor from the file (`handvla.model.lean_loading`).
+    `VLA.from_pretrained` is the public entry point."""
     directory = Path(directory)
+    target, target_dtype = resolve(device, dtype)
     config = read_config(directory)
-    processor = load_processor(directory / PROCESSOR_DIR) if (directory / PROCESSOR_DIR).is_dir() else None
-    model = VLA.from_config(config, processor, init_weights=False)
     weights = directory / WEIGHTS_FILE
     if not weights.is_file():
         raise CheckpointError(f"{directory}: no {WEIGHTS_FILE}")
-    load_weights_strict(model, load_file(str(weights)), weights)
+    processor = load_processor(directory / PROCESSOR_DIR) if (directory / PROCESSOR_DIR).is_dir() else None
+    with parameters_on_meta():
+        model = VLA.from_config(config, processor, init_weights=False)
+    try:
+        load_safetensors_into(model, weights, target, lambda name: part_dtype(name, target_dtype))
+    except WeightsMismatch as exc:
+        raise CheckpointError(str(exc)) from None
+    except torch.cuda.OutOfMemoryError as exc:
+        raise out_of_memory_error(target, f"loading {directory}", exc) from None
     stats_path = directory / STATISTICS_FILE
     model.statistics = Statistics.load(stats_path) if stats_path.is_file() else None
     return model.eval()

@@ -7,6 +7,12 @@ one differ only by the backbone key remapping of `handvla.model.key_layout`.
 ``predict_action`` mirrors the official low-level call: one image, one instruction, normalised and
 padded state / masks, FoV in radians; one VLM pass; ``sample_times`` chunks drawn with DDIM + CFG;
 returns normalised chunks ``[k, 16, 192]``.
+
+Precision: the backbone (vision tower, projector, Gemma-2 with its embedding table) runs in the
+model's dtype (`VLA.set_precision`, ``from_pretrained(dtype=...)``); the FoV MLP, the cognition token
+and the whole DiT with its diffusion schedule and DDIM / CFG arithmetic stay float32, as in the
+official code (the DiT asserts float32 parameters there; spec §1.4-§1.6, §5). The cognition feature
+is cast to float32 where it leaves the backbone.
 """
 
 from __future__ import annotations
@@ -38,6 +44,13 @@ from handvla.model.backbone import (
 from handvla.model.vlm_inputs import collate_vlm, process_sample
 
 OFFICIAL_IMAGE_SHORT_SIDE = 224
+# State-dict name prefixes of the parts kept in float32 whatever the backbone's dtype (module docstring).
+FLOAT32_PARTS = ("act_model.", "fov_encoder.", "cognition_token")
+
+
+def part_dtype(name: str, dtype: torch.dtype) -> torch.dtype:
+    """The dtype of the floating tensor ``name`` (a VLA state-dict key) in a model of ``dtype``."""
+    return torch.float32 if name.startswith(FLOAT32_PARTS) else dtype
 
 
 @dataclass
@@ -112,16 +125,29 @@ class VLA(nn.Module):
         self.statistics: Statistics | None = None
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path) -> VLA:
+    def from_pretrained(
+        cls,
+        directory: str | Path,
+        device: str | torch.device | None = "cpu",
+        dtype: str | torch.dtype | None = "float32",
+    ) -> VLA:
         """Load a model directory (layout in `handvla.model.checkpoints`) in eval mode, with its
         statistics as ``model.statistics`` (None when the directory has none).
 
+        ``device``: ``cpu`` (default), ``auto``, ``cuda``, ``cuda:N`` or ``meta`` (shapes and dtypes
+        only; `handvla.model.devices`). ``dtype``: the backbone's ``float32`` (default), ``bfloat16``
+        or ``float16`` (a name or a ``torch.dtype``); the FoV MLP, the cognition token and the DiT
+        stay float32 (module docstring). The model is built without weights and each tensor is copied
+        from the file straight into its device and dtype (`handvla.model.lean_loading`), so host
+        memory holds the weights once, not twice.
+
         Raises `handvla.model.checkpoints.CheckpointError` naming the path when the directory does not
-        hold a model whose weights fit its config.
+        hold a model whose weights fit its config, `handvla.model.devices.DeviceError` for a device
+        that cannot be used (no CUDA; out of memory, with the device's figures).
         """
         from handvla.model.checkpoints import read_model_dir  # checkpoints imports this module
 
-        return read_model_dir(directory)
+        return read_model_dir(directory, device, dtype)
 
     def save_pretrained(self, directory: str | Path) -> Path:
         """Write the model, its processor and ``self.statistics`` as a self-contained model directory
@@ -148,6 +174,23 @@ class VLA(nn.Module):
             backbone.lm_head.weight = backbone.model.language_model.embed_tokens.weight
             model = cls(config, backbone, processor)
         return model.eval()
+
+    def set_precision(self, dtype: str | torch.dtype) -> VLA:
+        """Cast the backbone's parameters to ``dtype`` and keep the `FLOAT32_PARTS` float32 (in place;
+        returns ``self``). Buffers are left alone: the rotary ``inv_freq`` keeps its float32 values,
+        as a model loaded with ``from_pretrained(dtype=...)`` has them."""
+        from handvla.model.devices import resolve_dtype
+
+        dtype = resolve_dtype(dtype)
+        with torch.no_grad():
+            for name, param in self.named_parameters():
+                param.data = param.data.to(part_dtype(name, dtype))
+        return self
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The backbone's dtype (the embedding table's)."""
+        return self.backbone.embed_tokens.weight.dtype
 
     @property
     def action_expert(self) -> ActionExpert:
@@ -224,7 +267,10 @@ class VLA(nn.Module):
 
         ``state`` / ``state_mask`` ``[212]`` (normalised, padded), ``action_mask`` ``[16, 192]``,
         ``fov`` ``[2]`` radians (horizontal, vertical), ``noise`` optional initial DDIM noise
-        ``[sample_times, 16, 192]``.
+        ``[sample_times, 16, 192]``; without it ``seed`` seeds noise drawn on the CPU (the same
+        chunks from one seed on every device, to the device's rounding), else the device's global RNG.
+        A non-finite cognition feature (float16 overflow) and a CUDA out-of-memory error raise
+        `handvla.model.devices.DeviceError`.
         """
         parse_instruction(instruction)
         state = _vector(state, (UNIFIED_STATE_DIM,), "state", np.float32)
@@ -237,28 +283,51 @@ class VLA(nn.Module):
             )
         if sample_times < 1:
             raise ValueError(f"sample_times must be >= 1, got {sample_times}")
+        k = sample_times
+        shape = (k, CHUNK, UNIFIED_ACTION_DIM)
+        if noise is None and seed is not None:
+            # drawn on the CPU, so that a seed gives the same noise (and chunks) on every device
+            noise = torch.randn(shape, generator=torch.Generator().manual_seed(int(seed)))
+        if noise is not None and tuple(noise.shape) != shape:
+            raise ValueError(f"noise must be {list(shape)}, got {list(noise.shape)}")
+        try:
+            return self._predict_chunks(
+                image, instruction, state, state_mask, action_mask, fov, num_ddim_steps, cfg_scale, k, noise
+            )
+        except torch.cuda.OutOfMemoryError as exc:
+            from handvla.model.devices import out_of_memory_error
+
+            raise out_of_memory_error(self.device, "predicting", exc) from None
+
+    def _predict_chunks(
+        self, image: np.ndarray | Image.Image, instruction: str, state: np.ndarray, state_mask: np.ndarray,
+        action_mask: np.ndarray, fov: np.ndarray, num_ddim_steps: int, cfg_scale: float, k: int,
+        noise: np.ndarray | Tensor | None,
+    ) -> np.ndarray:  # fmt: skip
+        """`predict_action` on checked inputs: one VLM pass in the backbone's dtype, the cognition
+        feature cast to the DiT's float32, ``k`` chunks sampled there."""
         inputs = self.encode_observation(image, instruction)
         device = self.device
         fov_t = torch.as_tensor(fov, device=device)[None]
         cognition = self.cognition(
             inputs["pixel_values"], inputs["input_ids"], inputs["attention_mask"], fov_t
         )
+        if not bool(torch.isfinite(cognition).all()):
+            from handvla.model.devices import DeviceError
+
+            hint = (
+                "; Gemma-2 can overflow float16, use --dtype bfloat16" if self.dtype == torch.float16 else ""
+            )
+            raise DeviceError(
+                f"the backbone's cognition feature is not finite in {str(self.dtype).removeprefix('torch.')}"
+                f"{hint}"
+            )
         dtype = next(self.action_expert.parameters()).dtype
-        k = sample_times
 
         def tile(x: np.ndarray, dt: torch.dtype) -> Tensor:
             t = torch.as_tensor(x, device=device).to(dt)
             return t.unsqueeze(0).expand(k, *t.shape).contiguous()
 
-        generator = None
-        if seed is not None:
-            generator = torch.Generator(device=device).manual_seed(int(seed))
-        if noise is not None:
-            noise = torch.as_tensor(noise, device=device, dtype=dtype)
-            if noise.shape != (k, CHUNK, UNIFIED_ACTION_DIM):
-                raise ValueError(
-                    f"noise must be [{k}, {CHUNK}, {UNIFIED_ACTION_DIM}], got {list(noise.shape)}"
-                )
         chunks = self.action_expert.sample(
             cognition.to(dtype).expand(k, -1),
             tile(state, dtype),
@@ -266,8 +335,7 @@ class VLA(nn.Module):
             tile(action_mask, dtype),
             num_steps=num_ddim_steps,
             cfg_scale=cfg_scale,
-            noise=noise,
-            generator=generator,
+            noise=None if noise is None else torch.as_tensor(noise).to(device=device, dtype=dtype),
         )
         return chunks.float().cpu().numpy()
 
