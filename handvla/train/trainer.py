@@ -29,7 +29,13 @@ from tqdm import tqdm
 
 from handvla.actions.normalization import Statistics
 from handvla.data.collate import VLACollator
-from handvla.model.checkpoints import import_official, init_model, load_weights_strict, read_config
+from handvla.model.checkpoints import (
+    import_official,
+    init_model,
+    load_weights_strict,
+    read_config,
+    write_model_files,
+)
 from handvla.model.vla import VLA, VLAConfig
 from handvla.train import checkpoint as ckpt
 from handvla.train.config import ConfigError, TrainConfig, config_from_dict
@@ -606,15 +612,10 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
         if step > start_step or latest is None:
             save(step)
         model_dir = None
+        # under FSDP, the full state dict gathered on rank 0 (CPU) is written as it is: no second model
         msd, _ = _full_state(model, None, fsdp)
         if env.is_main:
-            if fsdp:
-                final = VLA.from_config(model.config, processor)
-                load_weights_strict(final, msd, "final model")
-            else:
-                final = model
-            final.statistics = statistics
-            model_dir = final.save_pretrained(run_dir / MODEL_DIR)
+            model_dir = write_model_files(run_dir / MODEL_DIR, model.config, msd, processor, statistics)
         env.barrier()
     finally:
         bar.close()

@@ -239,6 +239,12 @@ def test_two_process_run_matches_one_process_with_the_same_global_batch(gen_dir,
     assert [r["step"] for r in rows] == list(range(1, 8))
     val = {r["step"]: r["val_loss"] for r in rows if "val_loss" in r}
     assert set(val) == ({4, 7} if strategy == "fsdp-resumed" else {7}) and all(v > 0 for v in val.values())
+    # the final model (under FSDP written from the state dict gathered on rank 0) loads strictly
+    final = tmp_path / strategy.split("-")[0] / "model"
+    assert set(load_file(str(final / "model.safetensors"))) == set(
+        load_file(str(tmp_path / "single" / "model" / "model.safetensors"))
+    )
+    assert VLA.from_pretrained(final).statistics is not None
 
 
 # ------------------------------------------------------------------ CLI and data layouts
