@@ -62,8 +62,9 @@ class CheckpointError(ValueError):
     """A model directory or checkpoint that does not fit; the message names the path."""
 
 
-def load_weights_strict(model: VLA, state_dict: Mapping[str, Tensor], source: str | Path) -> None:
-    """Load every weight of ``model`` from ``state_dict`` or raise with a readable key diff."""
+def checked_weights(model: VLA, state_dict: Mapping[str, Tensor], source: str | Path) -> dict[str, Tensor]:
+    """``state_dict`` with both names of the tied table, or `CheckpointError` with a readable key
+    diff when its keys or shapes do not fit ``model`` (whose parameters may be on ``meta``)."""
     state_dict = dict(state_dict)
     for key, twin in ((TIED_KEY, EMBED_KEY), (EMBED_KEY, TIED_KEY)):  # tied: files may hold one name
         if key not in state_dict and twin in state_dict:
@@ -72,7 +73,12 @@ def load_weights_strict(model: VLA, state_dict: Mapping[str, Tensor], source: st
     problems = describe_mismatch(expected, {k: tuple(v.shape) for k, v in state_dict.items()})
     if problems:
         raise CheckpointError(f"{source}: the weights do not fit the model:\n{problems}")
-    model.load_state_dict(state_dict, strict=True)
+    return state_dict
+
+
+def load_weights_strict(model: VLA, state_dict: Mapping[str, Tensor], source: str | Path) -> None:
+    """Load every weight of ``model`` from ``state_dict`` or raise with a readable key diff."""
+    model.load_state_dict(checked_weights(model, state_dict, source), strict=True)
 
 
 def write_model_dir(model: VLA, directory: str | Path) -> Path:
@@ -244,7 +250,7 @@ def import_official(source: str | Path, out: str | Path, backbone_dir: str | Pat
         backbone_dir = named
     backbone_config, processor = _local_backbone(backbone_dir)
     try:
-        # memory-mapped: the 3B release is not held in memory twice while it is copied into the model
+        # memory-mapped: the release is read page by page while its tensors are written out
         state_dict = torch.load(checkpoints[0], map_location="cpu", weights_only=True, mmap=True)
     except Exception as exc:
         raise CheckpointError(f"{checkpoints[0]}: cannot be read as a plain state dict ({exc})") from None
@@ -272,8 +278,13 @@ def import_official(source: str | Path, out: str | Path, backbone_dir: str | Pat
         raise CheckpointError(
             f"{checkpoints[0]}: backbone keys do not follow the 4.47 layout ({exc})"
         ) from None
-    model = VLA.from_config(config, processor, init_weights=False)
-    load_weights_strict(model, state_dict, checkpoints[0])
+    # checked against a model without weights, then written from the memory-mapped tensors as they
+    # are: no model is filled, so the release's weights are in memory once (its mapped pages) while
+    # the safetensors file is written
+    with parameters_on_meta():
+        skeleton = VLA.from_config(config, processor, init_weights=False)
+    state_dict = checked_weights(skeleton, state_dict, checkpoints[0])
+    tensors = {k: v.float() if v.is_floating_point() else v for k, v in state_dict.items()}
     stats_path = source / "statistics" / "dataset_statistics.json"
-    model.statistics = Statistics.load(stats_path) if stats_path.is_file() else None
-    return model.save_pretrained(out)
+    statistics = Statistics.load(stats_path) if stats_path.is_file() else None
+    return write_model_files(out, config, tensors, processor, statistics)
