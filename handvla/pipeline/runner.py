@@ -29,7 +29,7 @@ from handvla.episodes.dataset_dir import (
 from handvla.episodes.frame_index import build_frame_index
 from handvla.episodes.records import video_name_problem
 from handvla.pipeline.report_index import write_index
-from handvla.pipeline.video_job import ProcessSettings, VideoRecord, is_done, process_video
+from handvla.pipeline.video_job import ProcessSettings, VideoRecord, done_record, is_done, process_video
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".mkv", ".webm", ".avi", ".m4v"}
 
@@ -178,6 +178,15 @@ def _reject_bad_names(videos: Sequence[Path], dataset: DatasetDir) -> tuple[list
     return good, rejected
 
 
+def _record_finished_videos(dataset: DatasetDir, finished: list[Path]) -> None:
+    """Append the records of finished videos the manifest lacks: a run killed between a video's
+    ``done.json`` and its manifest line leaves such a video, which a rerun skips."""
+    recorded = {r.get("video") for r in dataset.read_manifest() if r.get("status") == "done"}
+    for video in finished:
+        if video.stem not in recorded:
+            dataset.append_manifest(done_record(dataset, video.stem))
+
+
 def _process_locked(
     videos: list[Path],
     out: str | Path,
@@ -198,6 +207,7 @@ def _process_locked(
             on_record(record)
     link_videos(dataset, videos)
     todo = [v for v in videos if not is_done(dataset, v.stem)]
+    _record_finished_videos(dataset, [v for v in videos if v not in todo])
     if todo:
         if executor == "local":
             stream = _run_local(todo, dataset.root, settings, workers)

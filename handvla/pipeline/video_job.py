@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from handvla.episodes.atomic import atomic_write_text
-from handvla.episodes.dataset_dir import DatasetDir
+from handvla.episodes.dataset_dir import DatasetDir, DatasetError
 from handvla.episodes.npy_io import read_episode, write_episode
 from handvla.episodes.records import CAPTION_NA, CAPTION_PENDING
 from handvla.episodes.slicing import slice_episode
@@ -78,6 +78,14 @@ def _stage_dir(dataset: DatasetDir, video_name: str) -> Path:
 
 def is_done(dataset: DatasetDir, video_name: str) -> bool:
     return (_stage_dir(dataset, video_name) / DONE_FILE).is_file()
+
+
+def done_record(dataset: DatasetDir, video_name: str) -> dict[str, Any]:
+    """The manifest record a finished video wrote into its ``done.json``."""
+    record = read_json(_stage_dir(dataset, video_name) / DONE_FILE)
+    if not isinstance(record, dict):
+        raise DatasetError(f"{_stage_dir(dataset, video_name) / DONE_FILE}: expected a JSON object")
+    return record
 
 
 def _motion_key(settings: ProcessSettings) -> dict[str, Any]:

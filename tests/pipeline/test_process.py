@@ -58,6 +58,27 @@ def test_process_writes_valid_pending_episodes_and_resumes(tmp_path):
     assert len((out / "manifest.jsonl").read_text().splitlines()) == 2
 
 
+def test_a_finished_video_missing_from_the_manifest_is_recorded_not_redone(tmp_path):
+    """A run killed between a video's done.json and its manifest line: the rerun skips the video
+    and appends its record from done.json, once."""
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    _video(videos / "clip0.mp4")
+    out = tmp_path / "ds"
+    _seed_motion(out, videos / "clip0.mp4")
+    [record] = process([videos], out, ProcessSettings(), name="test", progress=False)
+    (out / "manifest.jsonl").unlink()
+    done = out / WORK_DIR / "clip0" / "done.json"
+    mtime = done.stat().st_mtime_ns
+    assert process([videos], out, ProcessSettings(), name="test", progress=False) == []
+    assert done.stat().st_mtime_ns == mtime
+    manifest = [json.loads(line) for line in (out / "manifest.jsonl").read_text().splitlines()]
+    assert [(m["video"], m["status"]) for m in manifest] == [("clip0", "done")]
+    assert manifest[0]["episodes"] == record.episodes
+    assert process([videos], out, ProcessSettings(), name="test", progress=False) == []
+    assert len((out / "manifest.jsonl").read_text().splitlines()) == 1
+
+
 def test_an_unfinished_video_is_redone_and_a_bad_one_recorded(tmp_path):
     videos = tmp_path / "videos"
     videos.mkdir()

@@ -48,7 +48,8 @@ def _process_args(inputs, out: Path, server: ChatServer) -> list[str]:
 
 
 def _manifest(out: Path) -> list[dict]:
-    return [json.loads(line) for line in (out / "manifest.jsonl").read_text().splitlines()]
+    path = out / "manifest.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
 
 
 @pytest.fixture(scope="module")
@@ -147,7 +148,8 @@ def test_killed_run_resumes_without_redoing_finished_videos(tmp_path, vlm_server
     assert proc.returncode == -signal.SIGKILL
     assert not (out / WORK_DIR / "clip1" / "done.json").exists(), "clip1 finished before the kill"
     mtime = first_done.stat().st_mtime_ns
-    assert [m["video"] for m in _manifest(out)] == ["clip0"]
+    # the kill may land between clip0's done.json and its manifest line: the rerun then records it
+    assert [m["video"] for m in _manifest(out)] in (["clip0"], [])
 
     vlm_server.delay = 0.0
     rerun = subprocess.run(command + _process_args(videos, out, vlm_server), capture_output=True, text=True)
