@@ -190,7 +190,19 @@ def _worker(seed: int, count: int, directory: Path) -> None:
             signal.alarm(0)
         path.unlink()
         print(json.dumps({"case": i, "what": what, **result}), flush=True)
-    print(json.dumps({"rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}), flush=True)
+    print(json.dumps({"rss_mib": _peak_rss_mib()}), flush=True)
+
+
+def _peak_rss_mib() -> float:
+    """This process's peak RSS since it started. Linux's ``ru_maxrss`` carries over the peak of the
+    process image before ``exec`` (for a child of a large pytest process, that process's RSS), so the
+    high-water mark of the current address space (``VmHWM``) is read where there is one."""
+    status = Path("/proc/self/status")
+    if status.exists():
+        for line in status.read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def test_mutated_episodes_are_read_or_refused_cleanly(tmp_path: Path):
