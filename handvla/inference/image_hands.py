@@ -116,8 +116,6 @@ def label_hand_image(
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path = out_dir / f"{image_path.stem}.json"
     state_path = out_dir / f"{image_path.stem}.npy"
-    atomic_write_text(
-        json_path, json.dumps(hands_record(image_path.name, width, height, K, hands)) + "\n"
-    )
+    atomic_write_text(json_path, json.dumps(hands_record(image_path.name, width, height, K, hands)) + "\n")
     atomic_write_bytes(state_path, encode_episode_dict(hand_state(hands, fov_x_deg_of(K, width))))
     return HandImageResult(image_path, K, hands, json_path, state_path)
