@@ -61,6 +61,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from handvla.geometry import invert_se3
 from handvla.perception.focal_selfcal import FOCAL_RANGE, focal_from_fundamentals
 from handvla.perception.klt_tracks import FeatureTracks, select_keyframes, track_features
+from handvla.perception.native_logs import quiet_native_logs
 from handvla.perception.protocols import CameraPoses
 from handvla.perception.track_registration import register_frame, triangulate_tracks
 
@@ -231,7 +232,9 @@ def _refine_focal(pycolmap, rec, num_threads: int) -> None:
     options.refine_extra_params = False
     options.ceres.solver_options.max_num_iterations = MAPPER_OPTIONS["ba_global_max_num_iterations"]
     options.ceres.solver_options.num_threads = num_threads
-    pycolmap.bundle_adjustment(rec, options)
+    with quiet_native_logs():  # pycolmap's bundle_adjustment logs at INFO whatever minloglevel says
+        pycolmap.bundle_adjustment(rec, options)
+    pycolmap.logging.minloglevel = 2  # and leaves the level at 0
 
 
 @dataclass(frozen=True)

@@ -27,8 +27,9 @@ from collections.abc import Iterator
 
 VERBOSE_ENV = "HANDVLA_VERBOSE"
 
-# LiteRT / TFLite ("INFO: ...", "WARNING: ..."), glog / absl ("I0000 00:00:... file.cc:81] ...")
-_NOISE = re.compile(rb"^(?:(?:INFO|WARNING|VERBOSE\d*|DEBUG): |[IW]\d{4} \d\d:\d\d:\d+\.\d+ )")
+# LiteRT / TFLite ("INFO: ...", "WARNING: ..."), absl ("I0000 00:00:... file.cc:81] ...") and glog with
+# the year, as COLMAP logs ("I20261217 08:37:25.236935 ... bundle_adjustment.cc:46] ...")
+_NOISE = re.compile(rb"^(?:(?:INFO|WARNING|VERBOSE\d*|DEBUG): |[IW](?:\d{4}|\d{8}) \d\d:\d\d:\d+\.\d+ )")
 
 
 def show_native_logs() -> None:

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -9,6 +14,7 @@ import pytest
 from handvla.geometry import geodesic_angle, intrinsics_matrix, invert_se3
 from handvla.perception.colmap_poses import ColmapPoses, SfMError, verified_pairs
 from handvla.perception.klt_tracks import FeatureTracks, select_keyframes, track_features
+from handvla.perception.native_logs import VERBOSE_ENV
 from handvla.perception.track_registration import (
     MAX_ROTATION_STD_DEG,
     register_frame,
@@ -224,3 +230,21 @@ def test_degenerate_inputs_are_refused_not_raised():
     covered[:12, :12] = 0  # a corner of background left
     with pytest.raises(SfMError):
         ColmapPoses()(frames, [covered] * len(frames), None)
+
+
+def test_self_calibrated_poses_print_no_native_logs():
+    """COLMAP's mapping and the focal's bundle adjustment write nothing to the terminal (fd 2)."""
+    script = (
+        "import numpy as np, sys\n"
+        f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+        "from test_colmap_poses import _scene\n"
+        "from handvla.perception.colmap_poses import ColmapPoses\n"
+        "frames = _scene([0.01, 0.03, 0.0], [0.04, 0.01, 0.02], n=10)[0]\n"
+        "poses = ColmapPoses()(frames, [None] * len(frames), None)\n"
+        "print(poses.focal is not None and 'focal_pairs' in poses.info)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != VERBOSE_ENV}
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip() == "True"
+    assert res.stderr == "", res.stderr[-2000:]

@@ -50,11 +50,14 @@ def test_drop_native_noise_keeps_errors_and_other_lines():
         b"WARNING: Read-only tensor #3 has an unaligned buffer\n"
         b"I0000 00:00:1797494641.409082   29978 gl_context.cc:369] GL version\n"
         b"E0000 00:00:1797494641.409082   29978 graph.cc:12] failed\n"
+        b"I20261217 08:37:25.236935 140242197441408 bundle_adjustment.cc:46] === Global BA ===\n"
+        b"E20261217 08:36:50.778396 140299615452032 bundle_adjustment.cc:51] Need a frame.\n"
         b"progress 50%\n"
         b"INFO without a colon is ours\n"
     )
     assert drop_native_noise(text) == (
         b"E0000 00:00:1797494641.409082   29978 graph.cc:12] failed\n"
+        b"E20261217 08:36:50.778396 140299615452032 bundle_adjustment.cc:51] Need a frame.\n"
         b"progress 50%\n"
         b"INFO without a colon is ours\n"
     )
