@@ -9,6 +9,7 @@ import pytest
 import torch
 from rounding import assert_equal_up_to_rounding
 from safetensors.torch import load_file, save_file
+from tiny_inputs import INSTRUCTION, observation
 
 import handvla.model.lean_loading as lean
 from handvla.model import VLA
@@ -17,38 +18,17 @@ from handvla.model.checkpoints import (
     TIED_KEY,
     WEIGHTS_FILE,
     CheckpointError,
-    init_model,
     write_model_files,
 )
 from handvla.model.devices import DeviceError, resolve_device, resolve_dtype
 from handvla.model.vla import FLOAT32_PARTS
 
-INSTRUCTION = "Left hand: None. Right hand: Pick up the cup."
 CUDA = torch.cuda.is_available()
 needs_cuda = pytest.mark.skipif(not CUDA, reason="torch.cuda.is_available() is False: CUDA paths not run")
 
 
-@pytest.fixture(scope="module")
-def tiny_dir(tmp_path_factory):
-    torch.set_num_threads(1)
-    return init_model("tiny", tmp_path_factory.mktemp("m") / "tiny")
-
-
-@pytest.fixture(scope="module")
-def tiny(tiny_dir):
-    return VLA.from_pretrained(tiny_dir)
-
-
-def _inputs(seed=0):
-    rng = np.random.default_rng(seed)
-    image = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
-    state = rng.normal(size=212).astype(np.float32)
-    state_mask = np.zeros(212, bool)
-    state_mask[51:102] = True
-    state[~state_mask] = 0
-    action_mask = np.zeros((16, 192), bool)
-    action_mask[:, 51:102] = True
-    return image, state, state_mask, action_mask, np.array([1.2, 1.0], np.float32)
+def _inputs_small(seed=0):
+    return observation(seed, size=(240, 320))
 
 
 def _cognition(model, image):
@@ -196,7 +176,7 @@ def test_half_precision_backbone_keeps_the_official_float32_parts(tiny, tiny_dir
     assert all(torch.equal(v, half.state_dict()[k]) for k, v in cast.state_dict().items())
     assert all(torch.equal(v, dict(half.named_buffers())[k]) for k, v in cast.named_buffers())
 
-    image, state, state_mask, action_mask, fov = _inputs()
+    image, state, state_mask, action_mask, fov = _inputs_small()
     cognition = _cognition(half, image)
     assert cognition.dtype == dtype and bool(torch.isfinite(cognition).all())
     args = [torch.as_tensor(x)[None].float() for x in (state, state_mask, action_mask)]
@@ -213,7 +193,7 @@ def test_half_precision_backbone_keeps_the_official_float32_parts(tiny, tiny_dir
 
 def test_seeded_noise_is_drawn_on_the_cpu(tiny):
     """A seed gives the noise of a CPU generator with that seed, whatever the model's device."""
-    image, state, state_mask, action_mask, fov = _inputs(1)
+    image, state, state_mask, action_mask, fov = _inputs_small(1)
     noise = torch.randn(2, 16, 192, generator=torch.Generator().manual_seed(7))
     a = tiny.predict_action(
         image, INSTRUCTION, state, state_mask, action_mask, fov, 2, sample_times=2, seed=7
@@ -225,7 +205,7 @@ def test_seeded_noise_is_drawn_on_the_cpu(tiny):
 
 
 def test_non_finite_cognition_and_out_of_memory_are_clear_errors(tiny, monkeypatch):
-    image, state, state_mask, action_mask, fov = _inputs()
+    image, state, state_mask, action_mask, fov = _inputs_small()
     args = (image, INSTRUCTION, state, state_mask, action_mask, fov, 2)
     with monkeypatch.context() as patch:
         patch.setattr(type(tiny), "cognition", lambda self, *a: torch.full((1, 32), float("inf")))
@@ -294,7 +274,7 @@ def test_cuda_load_and_predict(tiny, tiny_dir, dtype):
     model = VLA.from_pretrained(tiny_dir, device="cuda", dtype=dtype)
     assert {p.device.type for p in model.parameters()} | {b.device.type for b in model.buffers()} == {"cuda"}
     assert model.action_expert.positional_embedding.dtype == torch.float32
-    image, state, state_mask, action_mask, fov = _inputs()
+    image, state, state_mask, action_mask, fov = _inputs_small()
     chunks = model.predict_action(
         image, INSTRUCTION, state, state_mask, action_mask, fov, 3, sample_times=2, seed=1
     )

@@ -4,38 +4,14 @@ import numpy as np
 import pytest
 import torch
 from official_release import write_official_release
+from tiny_inputs import INSTRUCTION, observation
 
 from handvla.model import VLA
 from handvla.model.checkpoints import CheckpointError, import_official, init_model
 
-INSTRUCTION = "Left hand: None. Right hand: Pick up the cup."
-
-
-@pytest.fixture(scope="module")
-def tiny_dir(tmp_path_factory):
-    torch.set_num_threads(1)
-    return init_model("tiny", tmp_path_factory.mktemp("m") / "tiny")
-
-
-@pytest.fixture(scope="module")
-def tiny(tiny_dir):
-    return VLA.from_pretrained(tiny_dir)
-
-
-def _inputs(seed=0):
-    rng = np.random.default_rng(seed)
-    image = rng.integers(0, 255, (368, 480, 3), dtype=np.uint8)
-    state = rng.normal(size=212).astype(np.float32)
-    state_mask = np.zeros(212, bool)
-    state_mask[51:102] = True
-    state[~state_mask] = 0
-    action_mask = np.zeros((16, 192), bool)
-    action_mask[:, 51:102] = True
-    return image, state, state_mask, action_mask, np.array([1.2, 1.0], np.float32)
-
 
 def test_predict_action_shapes_masks_and_seeds(tiny):
-    image, state, state_mask, action_mask, fov = _inputs()
+    image, state, state_mask, action_mask, fov = observation()
     a = tiny.predict_action(image, INSTRUCTION, state, state_mask, action_mask, fov, sample_times=3, seed=1)
     b = tiny.predict_action(image, INSTRUCTION, state, state_mask, action_mask, fov, sample_times=3, seed=1)
     assert a.shape == (3, 16, 192) and a.dtype == np.float32
@@ -64,7 +40,7 @@ def test_predict_action_shapes_masks_and_seeds(tiny):
     ],
 )
 def test_predict_action_input_errors(tiny, change, message):
-    image, state, state_mask, action_mask, fov = _inputs()
+    image, state, state_mask, action_mask, fov = observation()
     args = {"image": image, "instruction": INSTRUCTION, "state": state, "state_mask": state_mask,
             "action_mask": action_mask, "fov": fov} | change  # fmt: skip
     with pytest.raises(ValueError, match=message):
@@ -72,7 +48,7 @@ def test_predict_action_input_errors(tiny, change, message):
 
 
 def test_save_load_round_trip_is_exact(tiny, tmp_path):
-    image, state, state_mask, action_mask, fov = _inputs(2)
+    image, state, state_mask, action_mask, fov = observation(2)
     assert tiny.statistics is not None  # init_model writes identity statistics
     path = tiny.save_pretrained(tmp_path / "copy")
     assert {p.name for p in path.iterdir()} == {
@@ -100,7 +76,7 @@ def test_training_forward_backward(tiny):
         for block in model.action_expert.blocks:
             block.adaLN_modulation[1].weight.normal_(0, 0.02)
         model.action_expert.final_layer.linear.weight.normal_(0, 0.02)
-    image, state, state_mask, action_mask, fov = _inputs()
+    image, state, state_mask, action_mask, fov = observation()
     vlm = collate_vlm([process_sample(model.processor, image, INSTRUCTION)] * 2)
     batch = vlm | {
         "fov": torch.tensor(np.stack([fov, fov])),
@@ -128,7 +104,7 @@ def test_official_layout_checkpoint_imports_and_matches(tiny, tmp_path):
     out = import_official(tmp_path / "release", tmp_path / "imported", backbone_dir=backbone)
     imported = VLA.from_pretrained(out)
     assert imported.statistics is not None and imported.statistics.dataset_name == "identity"
-    image, state, state_mask, action_mask, fov = _inputs(4)
+    image, state, state_mask, action_mask, fov = observation(4)
     noise = torch.randn(2, 16, 192, generator=torch.Generator().manual_seed(0))
     a = tiny.predict_action(
         image, INSTRUCTION, state, state_mask, action_mask, fov, sample_times=2, noise=noise
