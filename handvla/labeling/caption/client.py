@@ -153,28 +153,24 @@ class _Deadline:
             self._timer.cancel()
 
 
-class _WatchedHTTPConnection(http.client.HTTPConnection):
-    """An HTTP connection whose socket its `_Deadline` can shut down."""
+class _Watched:
+    """Mixin for an ``http.client`` connection whose socket its `_Deadline` can shut down."""
 
     def __init__(self, *args: Any, deadline: _Deadline, **kwargs: Any):
         super().__init__(*args, **kwargs)
         self._deadline = deadline
 
     def connect(self) -> None:
-        super().connect()
-        self._deadline.watch(self.sock)
+        super().connect()  # type: ignore[misc]
+        self._deadline.watch(self.sock)  # type: ignore[attr-defined]
 
 
-class _WatchedHTTPSConnection(http.client.HTTPSConnection):
-    """An HTTPS connection whose (TLS) socket its `_Deadline` can shut down."""
+class _WatchedHTTPConnection(_Watched, http.client.HTTPConnection):
+    """A plain HTTP connection under a deadline."""
 
-    def __init__(self, *args: Any, deadline: _Deadline, **kwargs: Any):
-        super().__init__(*args, **kwargs)
-        self._deadline = deadline
 
-    def connect(self) -> None:
-        super().connect()
-        self._deadline.watch(self.sock)
+class _WatchedHTTPSConnection(_Watched, http.client.HTTPSConnection):
+    """An HTTPS connection under a deadline (the TLS socket is watched once the handshake is done)."""
 
 
 class _HTTPHandler(urllib.request.HTTPHandler):
