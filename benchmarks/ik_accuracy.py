@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from handvla.episodes import read_episode_dict
 from handvla.geometry import geodesic_angle, random_rotations
 from handvla.hands import (
     DEFAULT_PRIOR,
@@ -30,7 +31,6 @@ from handvla.hands import (
     sample_hand_pose,
     solve_ik,
 )
-from handvla.safe_pickle import NUMPY_GLOBALS, restricted_loads
 
 EXAMPLE = (
     Path(__file__).resolve().parents[2]
@@ -38,20 +38,6 @@ EXAMPLE = (
 )
 PRIORS = ("swing", "mean", "hinge")
 FINGER_ORDER = ("thumb", "index", "middle", "ring", "pinky")
-
-
-def read_episode(path: Path) -> dict:
-    """An episode ``.npy`` (a pickled 0-d object array) read with the restricted unpickler."""
-    with path.open("rb") as handle:
-        version = np.lib.format.read_magic(handle)
-        if version == (1, 0):
-            _, _, dtype = np.lib.format.read_array_header_1_0(handle)
-        else:
-            _, _, dtype = np.lib.format.read_array_header_2_0(handle)
-        if not dtype.hasobject:
-            raise ValueError(f"{path}: not a pickled episode")
-        array = restricted_loads(handle.read(), NUMPY_GLOBALS, path, encoding="latin1")
-    return array.item()
 
 
 def degrees(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -108,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     print("geodesic errors in degrees (medians); * = default prior; hinge@I = hinge about identity")
     print()
     if args.episode.is_file():
-        right = read_episode(args.episode)["right"]
+        right = read_episode_dict(args.episode)["right"]
         cols = (right["joints_camspace"], right["global_orient_camspace"], right["hand_pose"])
         report(
             f"official example {args.episode.name}: calibrate frames 0-12, solve 13-24 from joints_camspace",

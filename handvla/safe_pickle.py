@@ -1,17 +1,16 @@
-"""Restricted unpickling: load pickles from outside without running their code.
+"""What pickles from outside may name, and the error for what they may not.
 
-A pickle names the globals (classes, functions) it needs; `RestrictedUnpickler` resolves only the
-names in an explicit allow-list and refuses everything else with `UnsafePickleError`, before any of
-it runs. Callers build allow-lists for their format (`NUMPY_GLOBALS` for numpy arrays and scalars
-under both the numpy 1 ``numpy.core`` and the numpy 2 ``numpy._core`` names).
+`NUMPY_GLOBALS` is the allow-list of numpy's array and scalar reconstructors under both the numpy 1
+``numpy.core`` and the numpy 2 ``numpy._core`` names: the globals `handvla.bounded_unpickle` admits
+in every format, and the only ones the episode writer (`handvla.episodes.pickle_compat`) may emit. An
+allow-list alone does not make a pickle safe to read (numpy's ``__setstate__`` trusts its input, the C
+unpickler's memo and hashing are unbounded), so pickles from outside are read by
+`handvla.bounded_unpickle`, never by `pickle.Unpickler`.
 """
 
 from __future__ import annotations
 
-import io
-import pickle
 from collections.abc import Callable, Mapping
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -25,7 +24,7 @@ AllowList = Mapping[tuple[str, str], Callable[..., Any] | type]
 
 
 class UnsafePickleError(ValueError):
-    """A pickle asked for a global outside the allow-list (or a persistent id)."""
+    """A pickle asked for something its format does not admit (a global, an opcode, a state)."""
 
 
 def _numpy_globals() -> dict[tuple[str, str], Callable[..., Any] | type]:
@@ -40,34 +39,3 @@ def _numpy_globals() -> dict[tuple[str, str], Callable[..., Any] | type]:
 
 
 NUMPY_GLOBALS: AllowList = _numpy_globals()
-
-
-def refused_global(source: str, module: str, name: str) -> UnsafePickleError:
-    """The error for a pickle that names ``module.name``, outside its allow-list."""
-    return UnsafePickleError(
-        f"{source}: refused to load '{module}.{name}' (not an allowed type; "
-        "the file may be malicious or not in the expected format)"
-    )
-
-
-class RestrictedUnpickler(pickle.Unpickler):
-    """An unpickler that resolves only the globals of ``allowed``; ``source`` names the file in errors."""
-
-    def __init__(self, file: io.BufferedIOBase, allowed: AllowList, source: str, encoding: str = "ASCII"):
-        super().__init__(file, encoding=encoding)
-        self._allowed = allowed
-        self._source = source
-
-    def find_class(self, module: str, name: str) -> Any:
-        try:
-            return self._allowed[(module, name)]
-        except KeyError:
-            raise refused_global(self._source, module, name) from None
-
-    def persistent_load(self, pid: Any) -> Any:
-        raise UnsafePickleError(f"{self._source}: refused a pickle persistent id")
-
-
-def restricted_loads(data: bytes, allowed: AllowList, source: str | Path, encoding: str = "ASCII") -> Any:
-    """Unpickle ``data`` admitting only ``allowed`` globals; errors name ``source``."""
-    return RestrictedUnpickler(io.BytesIO(data), allowed, str(source), encoding=encoding).load()

@@ -5,7 +5,7 @@ A file is a ``.npy`` (any format version) holding a 0-d object array whose item 
 about the file's size, which is bounded: the path is opened without blocking (a FIFO or device named
 ``*.npy`` is refused, never waited on), its size is checked against `max_episode_bytes`
 (``$HANDVLA_MAX_EPISODE_BYTES`` or `DEFAULT_MAX_EPISODE_BYTES`) and its header parsed before the rest
-is read; the payload is unpickled by `handvla.episodes.bounded_unpickle`, which admits only numpy
+is read; the payload is unpickled by `handvla.bounded_unpickle` (`EPISODE_PICKLE`), which admits only numpy
 arrays and scalars in plain containers and checks every array against its declared shape. We write
 the format of the official files: ``.npy`` version 1.0, pickle protocol 3, ``numpy.core.multiarray``
 names (numpy 1.26 and 2.x both load it with ``np.load(path, allow_pickle=True).item()``).
@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from handvla.bounded_unpickle import PickleFormat, load_bounded_pickle
 from handvla.episodes.atomic import atomic_write_bytes
-from handvla.episodes.bounded_unpickle import load_episode_pickle
 from handvla.episodes.errors import EpisodeError, EpisodeFileError, one_line, shorten
 from handvla.episodes.npy_header import (
     MAX_HEADER_BYTES,
@@ -41,6 +41,8 @@ from handvla.safe_pickle import UnsafePickleError
 # hostile file can cost stays within a laptop's memory.
 DEFAULT_MAX_EPISODE_BYTES = 256 << 20
 MAX_EPISODE_BYTES_ENV = "HANDVLA_MAX_EPISODE_BYTES"
+# The only object array of an episode file is the 0-d outer array of the episode dict.
+EPISODE_PICKLE = PickleFormat("episode files", max_object_arrays=1)
 
 
 def max_episode_bytes() -> int:
@@ -88,7 +90,7 @@ def decode_episode_bytes(data: bytes, source: str | Path) -> dict[str, Any]:
     buffer = io.BytesIO(data)
     buffer.seek(offset)
     try:
-        obj, used = load_episode_pickle(buffer, str(source))
+        obj, used = load_bounded_pickle(buffer, str(source), EPISODE_PICKLE)
     except UnsafePickleError as err:
         reason = shorten(str(err).removeprefix(f"{source}: "))
         raise EpisodeFileError(source, f"unsafe content: {reason}") from None

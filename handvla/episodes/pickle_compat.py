@@ -1,4 +1,4 @@
-"""The pickle of an episode: numpy-1-compatible writing (reading: `handvla.episodes.bounded_unpickle`).
+"""The pickle of an episode: numpy-1-compatible writing (reading: `handvla.bounded_unpickle`).
 
 Episode files hold a 0-d object array whose item is a dict of numpy arrays and scalars, strings,
 ints, floats, None, lists, tuples and dicts. Writing uses pickle protocol 3 and the

@@ -36,7 +36,7 @@ from handvla.hands.mano_file import (
     save_mano_pickle,
 )
 from handvla.hands.mano_pickle import (
-    MANO_PICKLE_GLOBALS,
+    MANO_PICKLE,
     ChumpyArray,
     ChumpySelect,
     CscMatrix,
@@ -58,7 +58,7 @@ __all__ = [
     "MANO_FINGER_JOINTS",
     "MANO_JOINT_NAMES",
     "MANO_PARENTS",
-    "MANO_PICKLE_GLOBALS",
+    "MANO_PICKLE",
     "MANO_TIP_PARENTS",
     "MANO_TIP_VERTEX_IDS",
     "MIRROR_X",

@@ -1,4 +1,4 @@
-"""The official MANO model pickle (``MANO_RIGHT.pkl``) without chumpy: a restricted reader and a writer.
+"""The official MANO model pickle (``MANO_RIGHT.pkl``) without chumpy: a bounded reader and a writer.
 
 The released file is a Python-2 pickle (protocol 2; read with ``encoding='latin1'``) of a dict whose
 values are numpy arrays, Python-2 strings, a ``scipy.sparse`` CSC matrix (``J_regressor``, pickled under
@@ -16,134 +16,130 @@ SciPy's old module name ``scipy.sparse.csc``) and chumpy objects (``shapedirs`` 
 * ``scipy.sparse.csc.csc_matrix``: ``NEWOBJ`` then ``BUILD`` with the instance ``__dict__``:
   ``_shape``, ``data``, ``indices``, ``indptr`` (and ``maxprint``, ``format``).
 
-`read_mano_pickle` admits exactly these globals, plus numpy's array / dtype reconstructors and ``set``;
-chumpy and scipy objects are replaced by stand-ins that only record their state, and are then evaluated
-to plain numpy arrays (the sparse matrix to a dense one). Any other global is refused before anything
-runs (`handvla.safe_pickle.UnsafePickleError`, naming the file). `write_mano_pickle` writes a dict of
-the same structure, byte-level Python-2 style (``BINSTRING`` strings, ``numpy.core.multiarray`` names),
-so the reader can be tested on a file shaped like the real one without chumpy or MANO data.
+The file comes from outside, so `read_mano_pickle` reads it with `handvla.bounded_unpickle` (bounded
+opcodes, memo and nesting; every numpy array checked against its declared shape before numpy builds
+it), in the format `MANO_PICKLE`: numpy arrays, ``set`` calls and these three classes, under their
+old and new module names. No chumpy or SciPy code runs or is needed: each object becomes, at its
+``BUILD``, the numpy array chumpy or SciPy would compute, built only from parts checked first (a
+``Ch``'s ``x`` and a ``Select``'s ``a`` numeric arrays, its ``idxs`` integer indices within ``a``; a
+CSC matrix's ``data`` / ``indices`` / ``indptr`` one-dimensional, of consistent lengths, with row
+indices in range and ``indptr`` running from 0 without decreasing) and densified by numpy. Anything
+else is refused before it runs (`handvla.safe_pickle.UnsafePickleError`, one line naming the file).
+`write_mano_pickle` writes a dict of the same structure, byte-level Python-2 style (``BINSTRING``
+strings, ``numpy.core.multiarray`` names), so the reader can be tested on a file shaped like the real
+one without chumpy or MANO data.
 """
 
 from __future__ import annotations
 
-import builtins
 import io
+import math
 import pickle
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 
-from handvla.safe_pickle import NUMPY_GLOBALS, RestrictedUnpickler, UnsafePickleError
+from handvla.bounded_unpickle import PickledClass, PickleFormat, load_bounded_pickle
+from handvla.episodes.errors import one_line
+from handvla.safe_pickle import UnsafePickleError
 
 # ------------------------------------------------------------------------------------------------
 # Reading
 
-
-class _PickledStandIn:
-    """Stands in for a chumpy or scipy object during unpickling: records the state, runs nothing."""
-
-    kind: ClassVar[str] = ""
-
-    def __new__(cls, *args: Any, **kwargs: Any) -> _PickledStandIn:
-        obj = object.__new__(cls)
-        obj.state = None
-        return obj
-
-    def __setstate__(self, state: Any) -> None:
-        self.state = state
-
-
-class _ChStandIn(_PickledStandIn):
-    kind = "chumpy.ch.Ch"
-
-
-class _SelectStandIn(_PickledStandIn):
-    kind = "chumpy.reordering.Select"
-
-
-class _CscStandIn(_PickledStandIn):
-    kind = "scipy.sparse.csc_matrix"
-
-
-def _reconstructor(cls: type, base: type, state: Any) -> _PickledStandIn:
-    """``copy_reg._reconstructor`` (protocol 0/1 objects), restricted to the stand-ins."""
-    if not (isinstance(cls, type) and issubclass(cls, _PickledStandIn)) or base is not object:
-        raise UnsafePickleError(f"copy_reg._reconstructor called on {cls!r} / {base!r}")
-    return cls.__new__(cls)
-
-
-def _mano_globals() -> dict[tuple[str, str], Any]:
-    allowed: dict[tuple[str, str], Any] = dict(NUMPY_GLOBALS)
-    allowed[("chumpy.ch", "Ch")] = _ChStandIn
-    allowed[("chumpy", "Ch")] = _ChStandIn
-    allowed[("chumpy.reordering", "Select")] = _SelectStandIn
-    for module in ("scipy.sparse.csc", "scipy.sparse._csc", "scipy.sparse"):
-        allowed[(module, "csc_matrix")] = _CscStandIn
-    for module in ("__builtin__", "builtins"):
-        allowed[(module, "set")] = builtins.set
-    for module in ("copy_reg", "copyreg"):
-        allowed[(module, "_reconstructor")] = _reconstructor
-    return allowed
-
-
-MANO_PICKLE_GLOBALS = _mano_globals()
-
-
 _MAX_DENSE_ENTRIES = 10**8  # MANO's regressor has 16 x 778
 
 
-def _csc_to_dense(state: Any, where: str) -> np.ndarray:
-    if not isinstance(state, dict):
-        raise ValueError(f"{where}: csc_matrix state is a {type(state).__name__}, not a dict")
-    shape = state.get("_shape", state.get("shape"))
-    try:
-        data = np.asarray(state["data"])
-        indices = np.asarray(state["indices"], dtype=np.int64)
-        indptr = np.asarray(state["indptr"], dtype=np.int64)
-        n_rows, n_cols = (int(s) for s in shape)
-    except (KeyError, TypeError, ValueError) as err:
-        raise ValueError(f"{where}: malformed csc_matrix state ({err})") from None
-    if n_rows * n_cols > _MAX_DENSE_ENTRIES:
-        raise ValueError(f"{where}: csc_matrix of shape {(n_rows, n_cols)} is too large to densify")
-    if state.get("format", "csc") != "csc":
-        raise ValueError(f"{where}: sparse format {state.get('format')!r}, expected 'csc'")
-    nnz = int(indptr[-1]) if indptr.size else 0
-    if (
-        indptr.shape != (n_cols + 1,)
-        or data.shape != (nnz,)
-        or indices.shape != (nnz,)
-        or np.any(np.diff(indptr) < 0)
-        or (nnz and (indices.min() < 0 or indices.max() >= n_rows))
+def _state_dict(state: Any, keys: tuple[str, ...]) -> dict[str, Any]:
+    if type(state) is not dict:
+        raise ValueError(f"a {type(state).__name__}, not a dict")
+    missing = [key for key in keys if key not in state]
+    if missing:
+        raise ValueError(f"no {', '.join(repr(key) for key in missing)}")
+    return state
+
+
+def _array(value: Any, what: str, kinds: str, ndim: int | None = None) -> np.ndarray:
+    """``value`` if it is an ndarray of a dtype kind in ``kinds`` (and ``ndim`` dimensions)."""
+    if type(value) is not np.ndarray or value.dtype.kind not in kinds:
+        got = f"an array of {value.dtype}" if isinstance(value, np.ndarray) else f"a {type(value).__name__}"
+        raise ValueError(f"{what} is {got}, not a numeric array")
+    if ndim is not None and value.ndim != ndim:
+        raise ValueError(f"{what} has shape {value.shape}, not {ndim}-D")
+    return value
+
+
+def _shape(value: Any, what: str) -> tuple[int, ...]:
+    """``value`` as a shape: a tuple or list of non-negative Python or numpy integers."""
+    if type(value) not in (tuple, list) or not all(
+        (type(n) is int or isinstance(n, np.integer)) and n >= 0 for n in value
     ):
-        raise ValueError(f"{where}: inconsistent csc_matrix arrays")
+        raise ValueError(f"{what} (a {type(value).__name__}) is not a tuple of non-negative integers")
+    return tuple(int(n) for n in value)
+
+
+def _ch_value(state: Any) -> np.ndarray:
+    """A ``chumpy.ch.Ch``: its ``x`` ``(any shape)`` numeric array."""
+    return _array(_state_dict(state, ("x",))["x"], "'x'", "biuf")
+
+
+def _select_value(state: Any) -> np.ndarray:
+    """A ``chumpy.reordering.Select``: ``a.ravel()[idxs]``, reshaped to ``preferred_shape`` if given."""
+    state = _state_dict(state, ("a", "idxs"))
+    flat = _array(state["a"], "'a'", "biuf").ravel()
+    idxs = _array(state["idxs"], "'idxs'", "iu")
+    if idxs.size and (int(idxs.min()) < 0 or int(idxs.max()) >= flat.size):
+        raise ValueError(f"'idxs' outside the {flat.size} entries of 'a'")
+    selected = flat[idxs.astype(np.int64)]
+    if "preferred_shape" in state:
+        shape = _shape(state["preferred_shape"], "'preferred_shape'")
+        if math.prod(shape) != selected.size:
+            raise ValueError(f"'preferred_shape' {shape} for {selected.size} selected entries")
+        selected = selected.reshape(shape)
+    return selected
+
+
+def _csc_dense(state: Any) -> np.ndarray:
+    """A ``scipy.sparse`` CSC matrix as the dense ``(rows, cols)`` array of its ``data`` dtype
+    (duplicate entries add up, as in SciPy)."""
+    state = _state_dict(state, ("data", "indices", "indptr"))
+    shape = _shape(state.get("_shape", state.get("shape")), "shape")
+    if len(shape) != 2:
+        raise ValueError(f"shape {shape} is not 2-D")
+    n_rows, n_cols = shape
+    if n_rows * n_cols > _MAX_DENSE_ENTRIES:
+        raise ValueError(f"shape {shape} is too large to densify")
+    if state.get("format", "csc") != "csc":
+        raise ValueError(f"sparse format {state.get('format')!r:.40}, expected 'csc'")
+    data = _array(state["data"], "'data'", "biufc", ndim=1)
+    indices = _array(state["indices"], "'indices'", "iu", ndim=1).astype(np.int64)
+    indptr = _array(state["indptr"], "'indptr'", "iu", ndim=1).astype(np.int64)
+    if indptr.shape != (n_cols + 1,) or indptr[0] != 0 or np.any(np.diff(indptr) < 0):
+        raise ValueError(f"'indptr' is not {n_cols + 1} non-decreasing offsets from 0")
+    if not indptr[-1] == data.size == indices.size:
+        raise ValueError(f"{data.size} values and {indices.size} row indices for {indptr[-1]} entries")
+    if indices.size and (indices.min() < 0 or indices.max() >= n_rows):
+        raise ValueError(f"row indices outside the {n_rows} rows")
     dense = np.zeros((n_rows, n_cols), dtype=data.dtype)
     cols = np.repeat(np.arange(n_cols), np.diff(indptr))
-    np.add.at(dense, (indices, cols), data)  # duplicates add up, as in scipy
+    np.add.at(dense, (indices, cols), data)
     return dense
 
 
-def _evaluate(value: Any, where: str) -> Any:
-    """A stand-in as the numpy array chumpy / scipy would compute; any other value unchanged."""
-    if isinstance(value, _ChStandIn):
-        if not isinstance(value.state, dict) or "x" not in value.state:
-            raise ValueError(f"{where}: chumpy Ch without an 'x' array")
-        return np.asarray(_evaluate(value.state["x"], where))
-    if isinstance(value, _SelectStandIn):
-        state = value.state
-        if not isinstance(state, dict) or "a" not in state or "idxs" not in state:
-            raise ValueError(f"{where}: chumpy Select without 'a' / 'idxs'")
-        flat = np.asarray(_evaluate(state["a"], where)).ravel()
-        selected = flat[np.asarray(state["idxs"], dtype=np.int64)].copy()
-        if "preferred_shape" in state:
-            selected = selected.reshape(tuple(int(s) for s in state["preferred_shape"]))
-        return selected
-    if isinstance(value, _CscStandIn):
-        return _csc_to_dense(value.state, where)
-    return value
+def _mano_format() -> PickleFormat:
+    ch = PickledClass("chumpy.ch.Ch", _ch_value)
+    select = PickledClass("chumpy.reordering.Select", _select_value)
+    csc = PickledClass("scipy.sparse.csc_matrix", _csc_dense)
+    classes = {("chumpy.ch", "Ch"): ch, ("chumpy", "Ch"): ch, ("chumpy.reordering", "Select"): select}
+    for module in ("scipy.sparse.csc", "scipy.sparse._csc", "scipy.sparse"):
+        classes[(module, "csc_matrix")] = csc
+    return PickleFormat("MANO model files", encoding="latin1", set_calls=True, classes=classes)
+
+
+MANO_PICKLE = _mano_format()
 
 
 def read_mano_pickle(path: str | Path) -> dict[str, Any]:
@@ -151,22 +147,20 @@ def read_mano_pickle(path: str | Path) -> dict[str, Any]:
 
     chumpy objects become arrays (``Ch`` -> its ``x``; ``Select`` -> ``a.ravel()[idxs]`` reshaped),
     the CSC ``J_regressor`` becomes a dense array, strings stay strings. Raises
-    `handvla.safe_pickle.UnsafePickleError` for any other global (nothing from the file runs) and
-    ``ValueError`` for a file that is not a MANO dict; both name ``path``.
+    `handvla.safe_pickle.UnsafePickleError` for anything outside `MANO_PICKLE` (nothing from the file
+    runs) and ``ValueError`` for a file that is not a MANO dict; both are one line naming ``path``.
     """
     path = Path(path)
     data = path.read_bytes()
     try:
-        loaded = RestrictedUnpickler(
-            io.BytesIO(data), MANO_PICKLE_GLOBALS, str(path), encoding="latin1"
-        ).load()
+        loaded, _ = load_bounded_pickle(io.BytesIO(data), str(path), MANO_PICKLE)
     except UnsafePickleError:
         raise
-    except (pickle.UnpicklingError, EOFError, TypeError, ValueError, AttributeError, IndexError) as err:
-        raise ValueError(f"{path}: not a readable MANO model pickle ({type(err).__name__}: {err})") from None
+    except Exception as err:  # any failure inside the unpickler is a bad file, never a crash
+        raise ValueError(f"{path}: not a readable MANO model pickle ({one_line(err)})") from None
     if not isinstance(loaded, dict):
         raise ValueError(f"{path}: holds a {type(loaded).__name__}, not a MANO model dict")
-    return {str(key): _evaluate(value, f"{path}[{key!r}]") for key, value in loaded.items()}
+    return {str(key): value for key, value in loaded.items()}
 
 
 # ------------------------------------------------------------------------------------------------

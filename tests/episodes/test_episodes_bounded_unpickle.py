@@ -11,10 +11,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from handvla.bounded_unpickle import MAX_OPS, MAX_TUPLE_DEPTH, load_bounded_pickle
 from handvla.episodes import make_synthetic_episode, value_differences
-from handvla.episodes.bounded_unpickle import MAX_OPS, MAX_TUPLE_DEPTH, load_episode_pickle
 from handvla.episodes.crafted import huge_memo_index_episode, nested_tuple_key_episode
 from handvla.episodes.npy_header import object_scalar_header
+from handvla.episodes.npy_io import EPISODE_PICKLE
 from handvla.safe_pickle import UnsafePickleError
 
 try:  # numpy >= 2
@@ -25,8 +26,8 @@ except ImportError:  # numpy 1.x
 HEADER = len(object_scalar_header())
 
 
-def _load(payload: bytes, **limits: int) -> Any:
-    obj, used = load_episode_pickle(io.BytesIO(payload), "src", **limits)
+def _load(payload: bytes, max_ops: int = MAX_OPS) -> Any:
+    obj, used = load_bounded_pickle(io.BytesIO(payload), "src", EPISODE_PICKLE, max_ops)
     assert used == len(payload)
     return obj
 

@@ -393,7 +393,7 @@ def test_unpickler_failures_name_the_file(
     def fail(*args: object, **kwargs: object) -> None:
         raise error
 
-    monkeypatch.setattr(npy_io, "load_episode_pickle", fail)
+    monkeypatch.setattr(npy_io, "load_bounded_pickle", fail)
     with pytest.raises(EpisodeFileError, match=f"^{re.escape(str(episode_path))}: {reason}$"):
         read_episode(episode_path)
 

@@ -1,4 +1,4 @@
-"""The pickle of an episode read by a bounded, validating opcode interpreter (no ``pickle.Unpickler``).
+"""Pickles from outside read by a bounded, validating opcode interpreter (no ``pickle.Unpickler``).
 
 An allow-list of globals (`handvla.safe_pickle.NUMPY_GLOBALS`) is not enough to read numpy pickles
 from outside safely:
@@ -10,7 +10,7 @@ from outside safely:
   ``LONG_BINPUT`` can cost gigabytes;
 * hashing a dict key made of deeply nested tuples recurses in C without a depth check (a crash).
 
-So `load_episode_pickle` runs the opcode stream itself: `pickletools.genops` decodes each opcode and its
+So `load_bounded_pickle` runs the opcode stream itself: `pickletools.genops` decodes each opcode and its
 argument (declared lengths are checked against the bytes present, nothing is allocated ahead), and this
 module keeps the stack, the marks and a dict memo. It builds containers and scalars from opcodes (dict,
 list, tuple, set, frozenset, str, bytes, int, float, bool, None) and admits exactly these calls:
@@ -20,28 +20,41 @@ list, tuple, set, frozenset, str, bytes, int, float, bool, None) and admits exac
 * ``scalar(dtype, data)`` with a built non-object dtype and ``data`` of its item size;
 
 and ``BUILD`` once on each such array or dtype, with the state checked first: an array's dtype must be
-built, its data bytes must be exactly ``prod(shape) * itemsize`` long, and an object array must be 0-d
-with one element (the VITRA format's only object array is the outer 0-d array of the episode dict; at
-most ``max_object_arrays`` are admitted); a dtype's state must equal numpy's own state for that type.
-Opcodes that make other objects (``INST``, ``OBJ``, ``NEWOBJ``, extensions, persistent ids, out-of-band
-buffers) are refused.
+built, its data bytes must be exactly ``prod(shape) * itemsize`` long (a Python-2 ``str`` of data is
+taken as its latin-1 bytes, as numpy takes it), and an object array must be 0-d with one element (at
+most ``max_object_arrays`` of the `PickleFormat` are admitted); a dtype's state must equal numpy's own
+state for that type.
+
+A `PickleFormat` may admit more, for files that hold objects of other libraries (MANO's chumpy and
+SciPy objects, `handvla.hands.mano_pickle`): ``set(items)`` calls (how Python 2 pickled sets), and
+instances of its `PickledClass` es, made as protocol 2 makes instances (``NEWOBJ`` of the class with
+no arguments) and given their state by one ``BUILD``. No code of those classes exists here: the
+instance is a placeholder until its ``BUILD``, where the class's ``from_state`` turns the loaded state
+into the value that stands for the object (validating every part it uses); that value then replaces
+the placeholder on the stack and in the memo. A placeholder can only be built: one put into a
+container, handed to a call or left as the result (an object used before its state is set, as in a
+reference cycle) is refused. Other opcodes that make objects (``INST``, ``OBJ``, ``NEWOBJ_EX``,
+extensions, persistent ids, out-of-band buffers) are refused.
 
 Costs are bounded: at most ``max_ops`` opcodes (so every container, the stack and the memo hold fewer
 items than that), memo indices below ``max_ops`` (picklers number memo entries from 0, one per opcode
 at most), tuples nested at most `MAX_TUPLE_DEPTH` deep, arrays of at most `MAX_DIMS` dimensions.
+Error messages are one line of bounded length whatever the file holds.
 """
 
 from __future__ import annotations
 
+import builtins
 import io
 import math
 import pickletools
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from handvla.safe_pickle import NUMPY_GLOBALS, UnsafePickleError, refused_global
+from handvla.safe_pickle import NUMPY_GLOBALS, UnsafePickleError
 
 try:  # numpy >= 2
     from numpy._core import multiarray as _multiarray
@@ -49,10 +62,12 @@ except ImportError:  # numpy 1.x
     from numpy.core import multiarray as _multiarray  # type: ignore[no-redef]
 
 # An episode takes on the order of a thousand opcodes however many frames it has (each array is one
-# byte string); this admits a few hundred times that and keeps a stream of one-byte opcodes cheap.
+# byte string), a MANO model a few thousand; this admits a few hundred times that and keeps a stream of
+# one-byte opcodes cheap.
 MAX_OPS = 1 << 18
 MAX_TUPLE_DEPTH = 64  # episode tuples nest 2 deep (caption ranges); hashing deeper ones recurses in C
-MAX_DIMS = 32  # numpy 1's limit (numpy 2 allows 64); episode arrays have at most 4
+MAX_DIMS = 32  # numpy 1's limit (numpy 2 allows 64); episode and MANO arrays have at most 4
+MAX_MESSAGE_CHARS = 300  # what an error quotes from the file is cut so that the message stays short
 _PLAIN_KINDS = "biufcUSO"  # bool, signed, unsigned, float, complex, str, bytes, object
 _CONSTANTS: dict[str, Callable[[], Any]] = {
     "NONE": lambda: None,
@@ -63,20 +78,77 @@ _CONSTANTS: dict[str, Callable[[], Any]] = {
     "EMPTY_TUPLE": tuple,
     "EMPTY_SET": set,
 }
+_SET_GLOBALS = (("__builtin__", "set"), ("builtins", "set"))
+
+
+@dataclass(frozen=True)
+class PickledClass:
+    """A class a format pickles as an instance with a state (see the module docstring).
+
+    ``from_state(state)`` gets the loaded ``BUILD`` state (any value the format admits) and returns the
+    value that stands for the object, or raises ValueError saying what is wrong with the state; it
+    must build that value only from parts it has checked, since nothing else vouches for them.
+    ``name`` names the class in errors.
+    """
+
+    name: str
+    from_state: Callable[[Any], Any]
+
+
+@dataclass(frozen=True)
+class PickleFormat:
+    """What one kind of file may hold beyond numpy arrays, dtypes, scalars and plain containers.
+
+    ``name`` is the files' name in errors ("episode files"); ``encoding`` decodes Python-2 strings
+    as `pickle.load`'s argument does (``"latin1"`` for numpy data pickled by Python 2, ``"bytes"``);
+    ``max_object_arrays`` bounds the 0-d object arrays; ``set_calls`` admits ``set(items)``;
+    ``classes`` maps the ``(module, name)`` a pickle may name to the `PickledClass` it stands for.
+    """
+
+    name: str
+    encoding: str = "ASCII"
+    max_object_arrays: int = 0
+    set_calls: bool = False
+    classes: Mapping[tuple[str, str], PickledClass] = field(default_factory=dict)
+
+
+class _Instance:
+    """The placeholder of an instance of a `PickledClass` until its ``BUILD`` gives it ``value``."""
+
+    __slots__ = ("built", "cls", "value")
+
+    def __init__(self, cls: PickledClass):
+        self.cls = cls
+        self.built = False
+        self.value: Any = None
 
 
 def _is_shape(value: Any) -> bool:
     return type(value) is tuple and len(value) <= MAX_DIMS and all(type(n) is int and n >= 0 for n in value)
 
 
+def _name_of(func: Any) -> str:
+    """How errors name a global: a `PickledClass` by its name, a function or class by ``__name__``."""
+    return func.name if type(func) is PickledClass else getattr(func, "__name__", type(func).__name__)
+
+
+def _latin1_bytes(data: Any) -> Any:
+    """A Python-2 ``str`` of raw bytes (decoded as latin-1) as those bytes; anything else unchanged."""
+    if type(data) is str:
+        try:
+            return data.encode("latin-1")
+        except UnicodeEncodeError:
+            return data
+    return data
+
+
 class _Machine:
     """The stack machine of one load; see the module docstring for what it admits."""
 
-    def __init__(self, source: str, encoding: str, max_ops: int, max_object_arrays: int):
+    def __init__(self, source: str, fmt: PickleFormat, max_ops: int):
         self.source = source
-        self.encoding = encoding
+        self.fmt = fmt
         self.max_ops = max_ops
-        self.max_object_arrays = max_object_arrays
         self.stack: list[Any] = []
         self.marks: list[list[Any]] = []
         self.memo: dict[int, Any] = {}
@@ -88,6 +160,9 @@ class _Machine:
         self.tuple_depth: dict[int, tuple[Any, int]] = {}
 
     def refuse(self, what: str) -> UnsafePickleError:
+        what = " ".join(what.split())
+        if len(what) > MAX_MESSAGE_CHARS:
+            what = what[: MAX_MESSAGE_CHARS - 3] + "..."
         return UnsafePickleError(f"{self.source}: {what}")
 
     # --- the stream ---------------------------------------------------------------------------
@@ -100,10 +175,12 @@ class _Machine:
             name = opcode.name
             try:
                 if name == "STOP":
-                    return self.stack.pop(), pos + 1 - start
+                    result = self.stack.pop()
+                    self.settled([result])
+                    return result, pos + 1 - start
                 handler = _HANDLERS.get(name)
                 if handler is None:
-                    raise self.refuse(f"refused pickle opcode {name} (episode files never use it)")
+                    raise self.refuse(f"refused pickle opcode {name} ({self.fmt.name} never use it)")
                 handler(self, name, arg)
             except UnsafePickleError:
                 raise
@@ -122,7 +199,8 @@ class _Machine:
     def push_string(self, name: str, arg: str) -> None:
         """Python 2 strings: pickletools decodes them as latin-1, pickle with ``encoding``."""
         raw = arg.encode("latin-1")
-        self.stack.append(raw if self.encoding == "bytes" else raw.decode(self.encoding))
+        encoding = self.fmt.encoding
+        self.stack.append(raw if encoding == "bytes" else raw.decode(encoding))
 
     def put(self, name: str, arg: Any) -> None:
         index = len(self.memo) if name == "MEMOIZE" else int(arg)
@@ -131,7 +209,10 @@ class _Machine:
         self.memo[index] = self.stack[-1]
 
     def get(self, name: str, arg: Any) -> None:
-        self.stack.append(self.memo[int(arg)])
+        value = self.memo[int(arg)]
+        if type(value) is _Instance and value.built:
+            value = value.value
+        self.stack.append(value)
 
     def mark(self, name: str, arg: Any) -> None:
         self.marks.append(self.stack)
@@ -160,7 +241,7 @@ class _Machine:
     # (``self.stack`` is the stack below the mark only once `pop_mark` has returned.)
 
     def list_(self, name: str, arg: Any) -> None:
-        items = self.pop_mark()
+        items = self.settled(self.pop_mark())
         self.stack.append(items)
 
     def dict_(self, name: str, arg: Any) -> None:
@@ -168,11 +249,11 @@ class _Machine:
         self.stack.append(self.set_items({}, items))
 
     def frozenset_(self, name: str, arg: Any) -> None:
-        items = self.pop_mark()
+        items = self.settled(self.pop_mark())
         self.stack.append(frozenset(items))
 
     def append(self, name: str, arg: Any) -> None:
-        items = self.pop_mark() if name == "APPENDS" else [self.stack.pop()]
+        items = self.settled(self.pop_mark() if name == "APPENDS" else [self.stack.pop()])
         self.top(list).extend(items)
 
     def setitem(self, name: str, arg: Any) -> None:
@@ -186,7 +267,7 @@ class _Machine:
         self.set_items(self.top(dict), items)
 
     def additems(self, name: str, arg: Any) -> None:
-        items = self.pop_mark()
+        items = self.settled(self.pop_mark())
         self.top(set).update(items)
 
     def global_(self, name: str, arg: Any) -> None:
@@ -203,9 +284,19 @@ class _Machine:
         args = self.stack.pop()
         self.stack[-1] = self.call(self.stack[-1], args)
 
+    def newobj(self, name: str, arg: Any) -> None:
+        args = self.stack.pop()
+        cls = self.stack.pop()
+        if type(cls) is not PickledClass or type(args) is not tuple or args:
+            raise self.refuse(
+                f"refused pickle opcode NEWOBJ of {_name_of(cls)} ({self.fmt.name} use it only with no "
+                "arguments, on their own classes)"
+            )
+        self.stack.append(_Instance(cls))
+
     def build_top(self, name: str, arg: Any) -> None:
         state = self.stack.pop()
-        self.build(self.stack[-1], state)
+        self.stack[-1] = self.build(self.stack[-1], state)
 
     def ignore(self, name: str, arg: Any) -> None:
         """PROTO and FRAME: pickletools already reads frames as part of the stream."""
@@ -218,15 +309,24 @@ class _Machine:
     def top(self, kind: type) -> Any:
         target = self.stack[-1]
         if type(target) is not kind:
-            raise self.refuse(f"refused to add items to a {type(target).__name__}, not a {kind.__name__}")
+            what = target.cls.name if type(target) is _Instance else type(target).__name__
+            raise self.refuse(f"refused to add items to a {what}, not a {kind.__name__}")
         return target
 
     # --- containers ---------------------------------------------------------------------------
 
+    def settled(self, items: list[Any]) -> list[Any]:
+        """``items``, refused if one is a `PickledClass` instance (only ever one awaiting its
+        ``BUILD``: a built one is replaced by its value)."""
+        for item in items:
+            if type(item) is _Instance:
+                raise self.refuse(f"a {item.cls.name} used before its state is set")
+        return items
+
     def make_tuple(self, items: list[Any]) -> tuple[Any, ...]:
         """The tuple of ``items``, refused past `MAX_TUPLE_DEPTH` of tuples in tuples (hashing one
         recurses through them in C; a frozenset caches its items' hashes, so it ends the chain)."""
-        result = tuple(items)
+        result = tuple(self.settled(items))
         depth = 1 + max((self.depth_of(item) for item in items), default=0)
         if depth > MAX_TUPLE_DEPTH:
             raise self.refuse(f"tuples nested more than {MAX_TUPLE_DEPTH} deep")
@@ -243,6 +343,7 @@ class _Machine:
     def set_items(self, target: dict[Any, Any], items: list[Any]) -> dict[Any, Any]:
         if len(items) % 2:
             raise self.refuse("a dict with an odd number of keys and values")
+        self.settled(items)
         for i in range(0, len(items), 2):
             target[items[i]] = items[i + 1]
         return target
@@ -250,10 +351,18 @@ class _Machine:
     # --- globals and calls --------------------------------------------------------------------
 
     def find_class(self, module: str, name: str) -> Any:
-        try:
-            return NUMPY_GLOBALS[(module, name)]
-        except KeyError:
-            raise refused_global(self.source, module, name) from None
+        key = (module, name)
+        fmt = self.fmt
+        if key in NUMPY_GLOBALS:
+            return NUMPY_GLOBALS[key]
+        if key in fmt.classes:
+            return fmt.classes[key]
+        if fmt.set_calls and key in _SET_GLOBALS:
+            return builtins.set
+        raise self.refuse(
+            f"refused to load '{module}.{name}' (not an allowed type; the file may be malicious or not "
+            "in the expected format)"
+        )
 
     def call(self, func: Any, args: Any) -> Any:
         if type(args) is not tuple:
@@ -264,7 +373,9 @@ class _Machine:
             return self.new_dtype(*args)
         if func is _multiarray.scalar:
             return self.scalar(*args)
-        raise self.refuse(f"refused to call {getattr(func, '__name__', type(func).__name__)}")
+        if func is builtins.set:
+            return self.new_set(*args)
+        raise self.refuse(f"refused to call {_name_of(func)}")
 
     def reconstruct(self, cls: Any, shape: Any, typecode: Any) -> np.ndarray:
         if cls is not np.ndarray or not _is_shape(shape) or math.prod(shape) or typecode not in (b"b", "b"):
@@ -291,16 +402,23 @@ class _Machine:
     def scalar(self, dtype: Any, data: Any = None) -> Any:
         if id(dtype) not in self.built_dtypes or dtype.kind == "O":
             raise self.refuse("a numpy scalar of an unbuilt or object dtype")
+        data = _latin1_bytes(data)
         if type(data) is not bytes or len(data) != dtype.itemsize:
             size = len(data) if isinstance(data, bytes) else type(data).__name__
             raise self.refuse(f"a {dtype} scalar of {size} bytes (expected {dtype.itemsize})")
         return _multiarray.scalar(dtype, data)
 
+    def new_set(self, items: Any = ()) -> set[Any]:
+        if type(items) not in (list, tuple):
+            raise self.refuse(f"set of a {type(items).__name__}, not of a list")
+        return set(items)
+
     # --- BUILD --------------------------------------------------------------------------------
 
-    def build(self, inst: Any, state: Any) -> None:
+    def build(self, inst: Any, state: Any) -> Any:
+        """BUILD ``state`` into ``inst``; returns what stands for ``inst`` from now on."""
         if self.unbuilt_arrays.get(id(inst)) is inst:
-            self.check_array_state(state)
+            state = self.checked_array_state(state)
             del self.unbuilt_arrays[id(inst)]
             inst.__setstate__(state)
         elif self.unbuilt_dtypes.get(id(inst)) is inst:
@@ -308,10 +426,21 @@ class _Machine:
             del self.unbuilt_dtypes[id(inst)]
             inst.__setstate__(state)
             self.built_dtypes[id(inst)] = inst
+        elif type(inst) is _Instance and not inst.built:
+            self.settled([state])
+            try:
+                inst.value = inst.cls.from_state(state)
+            except ValueError as err:
+                raise self.refuse(f"{inst.cls.name} state: {err}") from None
+            inst.built = True
+            return inst.value
         else:
-            raise self.refuse(f"refused BUILD on a {type(inst).__name__} (only on new arrays and dtypes)")
+            what = inst.cls.name if type(inst) is _Instance else type(inst).__name__
+            raise self.refuse(f"refused BUILD on a {what} (only once on each new array, dtype or object)")
+        return inst
 
-    def check_array_state(self, state: Any) -> None:
+    def checked_array_state(self, state: Any) -> tuple[Any, ...]:
+        """``state`` checked as an array's, with Python-2 ``str`` data as its bytes."""
         if not (type(state) is tuple and len(state) == 5):
             raise self.refuse("array state is not numpy's (version, shape, dtype, fortran, data)")
         version, shape, dtype, fortran, data = state
@@ -321,17 +450,15 @@ class _Machine:
             raise self.refuse("array state with an unbuilt dtype")
         if dtype.kind == "O":
             if shape != ():
-                raise self.refuse(
-                    f"object array of shape {shape} (episode files hold one object array, the 0-d "
-                    "outer array of the episode dict)"
-                )
+                raise self.refuse(f"object array of shape {shape} ({self.fmt.name} hold only 0-d ones)")
             if type(data) is not list or len(data) != 1:
                 count = len(data) if type(data) is list else type(data).__name__
                 raise self.refuse(f"0-d object array state holds {count} elements, not 1")
             self.object_arrays += 1
-            if self.object_arrays > self.max_object_arrays:
-                raise self.refuse(f"more than {self.max_object_arrays} object arrays")
-            return
+            if self.object_arrays > self.fmt.max_object_arrays:
+                raise self.refuse(f"more than {self.fmt.max_object_arrays} object arrays")
+            return state
+        data = _latin1_bytes(data)
         if type(data) is not bytes:
             raise self.refuse(f"array data is a {type(data).__name__}, not bytes")
         expected = math.prod(shape) * dtype.itemsize
@@ -339,6 +466,7 @@ class _Machine:
             raise self.refuse(
                 f"array of shape {shape} and dtype {dtype} needs {expected} bytes, its state has {len(data)}"
             )
+        return (version, shape, dtype, fortran, data)
 
     def check_dtype_state(self, dtype: np.dtype, state: Any) -> None:
         if not (type(state) is tuple and len(state) == 8 and state[1] in ("<", ">", "|", "=")):
@@ -360,9 +488,9 @@ class _Machine:
 
 
 def _handlers() -> dict[str, Callable[[_Machine, str, Any], None]]:
-    """Opcode name -> handler. Opcodes not listed (``INST``, ``OBJ``, ``NEWOBJ``, ``NEWOBJ_EX``,
-    ``EXT1/2/4``, ``PERSID``, ``BINPERSID``, ``NEXT_BUFFER``, ``READONLY_BUFFER``) are refused: they
-    make objects of other types, and episode files never use them."""
+    """Opcode name -> handler. Opcodes not listed (``INST``, ``OBJ``, ``NEWOBJ_EX``, ``EXT1/2/4``,
+    ``PERSID``, ``BINPERSID``, ``NEXT_BUFFER``, ``READONLY_BUFFER``) are refused: they make objects of
+    other types, and no format read here uses them."""
     groups: dict[Callable[[_Machine, str, Any], None], str] = {
         _Machine.push_arg: "INT BININT BININT1 BININT2 LONG LONG1 LONG4 FLOAT BINFLOAT UNICODE "
         "SHORT_BINUNICODE BINUNICODE BINUNICODE8 SHORT_BINBYTES BINBYTES BINBYTES8 BYTEARRAY8",
@@ -382,6 +510,7 @@ def _handlers() -> dict[str, Callable[[_Machine, str, Any], None]]:
         _Machine.additems: "ADDITEMS",
         _Machine.global_: "GLOBAL STACK_GLOBAL",
         _Machine.reduce: "REDUCE",
+        _Machine.newobj: "NEWOBJ",
         _Machine.build_top: "BUILD",
         _Machine.ignore: "PROTO FRAME",
     }
@@ -391,17 +520,15 @@ def _handlers() -> dict[str, Callable[[_Machine, str, Any], None]]:
 _HANDLERS = _handlers()
 
 
-def load_episode_pickle(
-    payload: io.BytesIO,
-    source: str,
-    encoding: str = "ASCII",
-    max_ops: int = MAX_OPS,
-    max_object_arrays: int = 1,
+def load_bounded_pickle(
+    payload: io.BytesIO, source: str, fmt: PickleFormat, max_ops: int = MAX_OPS
 ) -> tuple[Any, int]:
-    """Unpickle from ``payload`` (read from its current position) as the module docstring describes.
+    """Unpickle from ``payload`` (read from its current position) what ``fmt`` admits, as the module
+    docstring describes.
 
     Returns the object and the number of bytes the pickle used. Raises
-    `handvla.safe_pickle.UnsafePickleError` (naming ``source``) for anything refused and ValueError
-    for a malformed or truncated stream; nothing from the payload runs.
+    `handvla.safe_pickle.UnsafePickleError` (naming ``source``) for anything refused, including a
+    `PickledClass` state its ``from_state`` rejects, and ValueError for a malformed or truncated
+    stream; nothing from the payload runs.
     """
-    return _Machine(source, encoding, max_ops, max_object_arrays).run(payload)
+    return _Machine(source, fmt, max_ops).run(payload)
