@@ -254,7 +254,8 @@ def test_config_refuses_a_budget_below_one_message():
 
 def test_idle_clients_are_disconnected_and_free_their_slot(tiny_model_dir):
     predictor = Predictor.from_pretrained(tiny_model_dir, num_ddim_steps=2)
-    with PolicyServer(predictor, ServerConfig(port=0, max_connections=2, idle_timeout=0.5)) as srv:
+    # long enough that the three connections below are made before the first idle one is closed
+    with PolicyServer(predictor, ServerConfig(port=0, max_connections=2, idle_timeout=2.0)) as srv:
         with contextlib.ExitStack() as stack:
             idle = [stack.enter_context(connect(f"ws://127.0.0.1:{srv.port}")) for _ in range(2)]
             with pytest.raises(InvalidStatus):  # both slots taken
