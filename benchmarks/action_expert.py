@@ -1,47 +1,109 @@
-"""Latency of the action expert's CFG DDIM sampling for one observation (random weights).
+"""Latency of the action expert's CFG DDIM sampling for one observation (random weights), side by side
+with the official VITRA sampler when a checkout of it is given.
 
-Compares :meth:`ActionExpert.sample` with the condition cache (default: condition, state and timestep
-embeddings and all adaLN modulations computed once per call) against the naive official-style loop
-(``cache_condition=False``: a full 2N-row DiT forward via ``predict_noise`` at every step). The two
-are timed interleaved; "rel. diff" is max |cached − naive| / max |cached| (float rounding).
+Variants, timed interleaved call by call (other processes' load hits them alike), median and min of
+``--runs`` calls after ``--warmup``:
 
-Then the end-to-end latency of ``VLA.predict_action`` (one VLM pass + sampling, image preprocessing
-included) with the tiny shipped model (`handvla model init --config tiny`).
+* ``ours``: :meth:`ActionExpert.sample`, default path, on an expert built by
+  :meth:`ActionExpert.from_official_state_dict` (condition, state, timestep embeddings and adaLN
+  modulations once per call; oneDNN-laid-out weights for the per-step linears).
+* ``naive``: ``sample(..., cache_condition=False)``: the official loop's arithmetic in our code, a full
+  2N-row DiT forward with every embedding recomputed at each step.
+* ``official``: the official ``DiffusionPolicy.sample`` (``--official PATH``: a microsoft/VITRA checkout;
+  its DiT needs ``timm`` importable, e.g. ``pip install --target DIR --no-deps timm==0.9.10`` and
+  ``PYTHONPATH=DIR``), loaded with the same weights. timm imports torchvision for image code the DiT
+  never runs; where torchvision cannot load (a CUDA torchvision wheel next to a CPU torch), an empty
+  placeholder module is registered for it, and said so.
 
-Usage: ``.venv/bin/python benchmarks/action_expert.py [--size DiT-B] [--device cpu] [--runs 7]``
+For each N it also prints the largest difference between our samples and the official (or naive) ones
+on the same noise, the profiler's split of ``ours`` into GEMMs / attention / the rest, and the effective
+bandwidth (bytes of weights read per call / time) next to this machine's copy bandwidth.
+
+Then the end-to-end latency of ``VLA.predict_action`` with the tiny shipped model.
+
+Usage: ``.venv/bin/python benchmarks/action_expert.py [--official PATH] [--threads 2] [--runs 5]
+[--device cpu|cuda]``. ``--device cuda`` without a CUDA device prints a skip message and exits 0.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
+import importlib.abc
+import importlib.machinery
 import statistics
+import sys
 import time
+import types
 from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import torch
+from torch.profiler import ProfilerActivity, profile
 
-from handvla.model.action_expert import ActionExpert, ActionExpertConfig
+from handvla.model import ActionExpert
+
+TOKEN_SIZE, STATE_DIM, CHUNK, ACTION_DIM = 2304, 212, 16, 192
+GEMM_OPS = ("mkldnn::_linear_pointwise", "aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm")
+FLOAT_BYTES = 4
 
 
-def _inputs(sample_times: int, device: torch.device, seed: int = 0):
-    """One observation tiled ``sample_times`` times (as the official ``predict_action`` does)."""
+class _PlaceholderFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """Imports ``torchvision`` and its submodules as empty placeholders (see the module docstring)."""
+
+    def find_spec(self, name: str, path: Any, target: Any = None) -> importlib.machinery.ModuleSpec | None:
+        if name == "torchvision" or name.startswith("torchvision."):
+            return importlib.machinery.ModuleSpec(name, self, is_package=True)
+        return None
+
+    def create_module(self, spec: importlib.machinery.ModuleSpec) -> types.ModuleType:
+        from unittest import mock
+
+        module = mock.MagicMock(name=spec.name)
+        module.__path__, module.__spec__ = [], spec
+        return module
+
+    def exec_module(self, module: types.ModuleType) -> None:
+        """Nothing to run: every attribute of a placeholder is a placeholder."""
+
+
+def load_official_policy(checkout: Path) -> Any:
+    """The official ``DiffusionPolicy`` class from a VITRA checkout, imported without ``vitra/models``'
+    package init (which pulls in the VLM stack)."""
+    try:
+        import torchvision  # noqa: F401
+    except Exception as err:  # a CUDA build's ops fail to register on a CPU torch
+        print(f"torchvision does not import ({type(err).__name__}); a placeholder stands in for timm")
+        for name in [m for m in sys.modules if m == "torchvision" or m.startswith("torchvision.")]:
+            del sys.modules[name]
+        sys.meta_path.insert(0, _PlaceholderFinder())
+    sys.path.insert(0, str(checkout))
+    for name, sub in (("vitra", "vitra"), ("vitra.models", "vitra/models")):
+        package = types.ModuleType(name)
+        package.__path__ = [str(checkout / sub)]
+        sys.modules[name] = package
+    from vitra.models.action_model.diffusion_policy import DiffusionPolicy
+
+    return DiffusionPolicy
+
+
+def _inputs(n: int, device: torch.device, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    """One observation tiled ``n`` times (as ``predict_action`` does): cognition ``[n, 1, 2304]``, state
+    and state mask ``[n, 212]``, action mask ``[n, 16, 192]`` (one hand's 51 dims + the other's)."""
     g = torch.Generator().manual_seed(seed)
-    cog = torch.randn(1, 2304, generator=g).expand(sample_times, -1)
-    state = torch.randn(1, 212, generator=g).expand(sample_times, -1)
-    smask = torch.zeros(sample_times, 212, dtype=torch.bool)
-    smask[:, :102] = True
-    amask = torch.zeros(sample_times, 16, 192, dtype=torch.bool)
-    amask[:, :, :102] = True
-    noise = torch.randn(sample_times, 16, 192, generator=g)
-    return [v.to(device) for v in (cog, state, smask, amask, noise)]
+    cog = torch.randn(1, 1, TOKEN_SIZE, generator=g).expand(n, 1, -1).contiguous()
+    state = torch.randn(1, STATE_DIM, generator=g).expand(n, -1).contiguous()
+    smask = torch.zeros(n, STATE_DIM)
+    smask[:, :102] = 1
+    amask = torch.zeros(n, CHUNK, ACTION_DIM)
+    amask[:, :, :102] = 1
+    return tuple(v.to(device) for v in (cog, state, smask, amask))
 
 
 def _time_ms(
     fns: dict[str, Callable[[], object]], device: torch.device, warmup: int, runs: int
 ) -> dict[str, tuple[float, float]]:
-    """(median, min) wall time in ms of each function; the functions are interleaved run by run so that
-    load from other processes affects them alike."""
+    """(median, min) wall time in ms of each function, interleaved call by call."""
     times: dict[str, list[float]] = {name: [] for name in fns}
     for i in range(warmup + runs):
         for name, fn in fns.items():
@@ -56,57 +118,145 @@ def _time_ms(
     return {name: (statistics.median(t), min(t)) for name, t in times.items()}
 
 
+def copy_bandwidth_gbs(device: torch.device, mib: int = 512, runs: int = 5) -> float:
+    """This machine's memory bandwidth: bytes read + written by a large tensor copy / time (best run)."""
+    src = torch.ones(mib * 2**20 // FLOAT_BYTES, device=device)
+    dst = torch.empty_like(src)
+    best = float("inf")
+    for _ in range(runs):
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        dst.copy_(src)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - start)
+    return 2 * src.numel() * FLOAT_BYTES / best / 1e9
+
+
+def weight_bytes_per_call(model: ActionExpert, steps: int) -> tuple[int, int]:
+    """Bytes of weights one sample call reads: (ours, the official loop). Ours reads the token-wise
+    weights (attention, MLP, action embedder, output linear) at every step and the rest (adaLN, condition,
+    state and timestep embedders) once; the official loop reads every parameter at every step."""
+    total = sum(p.numel() for p in model.parameters())
+    per_step_modules = [m for b in model.blocks for m in (b.attn, b.mlp)]
+    per_step_modules += [model.x_embedder, model.final_layer.linear]
+    per_step = sum(p.numel() for m in per_step_modules for p in m.parameters())
+    return (per_step * steps + total - per_step) * FLOAT_BYTES, total * steps * FLOAT_BYTES
+
+
+def profile_split(fn: Callable[[], object]) -> tuple[float, float, float]:
+    """Shares (GEMM, attention, rest) of self CPU time in one call of ``fn``."""
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    gemm = attention = total = 0.0
+    for event in prof.key_averages():
+        total += event.self_cpu_time_total
+        if event.key in GEMM_OPS:
+            gemm += event.self_cpu_time_total
+        elif "attention" in event.key:
+            attention += event.self_cpu_time_total
+    return gemm / total, attention / total, 1 - (gemm + attention) / total
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--size", default="DiT-B")
+    parser.add_argument("--official", type=Path, help="a microsoft/VITRA checkout (its root directory)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--cfg-scale", type=float, default=5.0)
     parser.add_argument("--sample-times", type=int, nargs="+", default=[1, 4])
     parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--runs", type=int, default=9)
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--skip-e2e", action="store_true", help="skip the tiny-model predict_action part")
     args = parser.parse_args()
 
-    threads = len(os.sched_getaffinity(0))
-    torch.set_num_threads(threads)
     device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        print("SKIP: --device cuda asked, but this torch sees no CUDA device (CPU build or no GPU)")
+        return
+    torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    model = ActionExpert(ActionExpertConfig(size=args.size))
-    with torch.no_grad():  # the adaLN-Zero layers start at zero; make every layer non-trivial
-        for p in model.parameters():
-            if torch.count_nonzero(p) == 0:
-                p.normal_(0, 0.02)
+    policy = None
+    if args.official is not None:
+        policy_cls = load_official_policy(args.official.resolve())
+        policy = policy_cls(
+            token_size=TOKEN_SIZE,
+            model_type="DiT-B",
+            in_channels=ACTION_DIM,
+            future_action_window_size=CHUNK - 1,
+            use_state="DiT",
+            state_dim=STATE_DIM,
+        )
+        net_state = policy.net.state_dict()
+    else:
+        net_state = ActionExpert().state_dict()
+    with torch.no_grad():  # adaLN-Zero starts at zero: make every layer non-trivial
+        for value in net_state.values():
+            value.normal_(0, 0.02)
+    model = ActionExpert.from_official_state_dict({"act_model.net." + k: v for k, v in net_state.items()})
     model = model.to(device).eval()
+    if policy is not None:
+        policy = policy.to(device).eval()
     n_params = sum(p.numel() for p in model.parameters())
     print(
-        f"{args.size} ({n_params:,} params), device={device}, torch {torch.__version__}, threads={threads}, "
-        f"{args.steps} DDIM steps, cfg_scale={args.cfg_scale}, "
-        f"median of {args.runs} runs after {args.warmup} warm-up"
+        f"DiT-B ({n_params:,} params), device={device}, torch {torch.__version__}, threads={args.threads}, "
+        f"{args.steps} DDIM steps, cfg_scale={args.cfg_scale}, median (min) of {args.runs} calls after "
+        f"{args.warmup} warm-ups, interleaved"
     )
-    print("ms per call, median (min)")
-    print(f"{'sample_times':>12} {'cached':>16} {'naive':>16} {'speed-up':>9} {'rel. diff':>10}")
+    bandwidth = copy_bandwidth_gbs(device)
+    ours_bytes, official_bytes = weight_bytes_per_call(model, args.steps)
+    print(
+        f"copy bandwidth {bandwidth:.1f} GB/s; weights read per call: ours {ours_bytes / 1e9:.2f} GB, "
+        f"official loop {official_bytes / 1e9:.2f} GB"
+    )
     for n in args.sample_times:
-        cog, state, smask, amask, noise = _inputs(n, device)
+        cog, state, smask, amask = _inputs(n, device)
 
-        def run(cache: bool, cog=cog, state=state, smask=smask, amask=amask, noise=noise) -> torch.Tensor:
+        def noise(n: int = n) -> torch.Tensor:
+            torch.manual_seed(n)
+            return torch.randn(n, CHUNK, ACTION_DIM, device=device)
+
+        def ours(cog=cog, state=state, smask=smask, amask=amask, noise=noise) -> torch.Tensor:
+            return model.sample(cog, state, smask, amask, args.steps, args.cfg_scale, noise=noise())
+
+        def naive(cog=cog, state=state, smask=smask, amask=amask, noise=noise) -> torch.Tensor:
             return model.sample(
-                cog, state, smask, amask, args.steps, args.cfg_scale, noise=noise, cache_condition=cache
+                cog, state, smask, amask, args.steps, args.cfg_scale, noise=noise(), cache_condition=False
             )
 
-        out = run(True)
-        diff = (out - run(False)).abs().max().item() / out.abs().max().item()
-        ms = _time_ms(
-            {"cached": lambda run=run: run(True), "naive": lambda run=run: run(False)},
-            device,
-            args.warmup,
-            args.runs,
-        )
-        (cached, cached_min), (naive, naive_min) = ms["cached"], ms["naive"]
+        fns: dict[str, Callable[[], torch.Tensor]] = {"ours": ours, "naive": naive}
+        if policy is not None:
+
+            def official(cog=cog, state=state, smask=smask, amask=amask, n=n) -> torch.Tensor:
+                torch.manual_seed(n)  # the official sampler draws its x_T itself: the same noise as ours
+                steps, scale = args.steps, args.cfg_scale
+                return policy.sample(cog, scale, state[:, None], smask[:, None], True, steps, amask) * amask
+
+            fns["official"] = official
+        with torch.no_grad():
+            reference = fns["official" if policy is not None else "naive"]()
+            got = ours()
+            diff = (got - reference).abs().max().item()
+            ms = _time_ms(fns, device, args.warmup, args.runs)
+            gemm, attention, rest = profile_split(ours) if device.type == "cpu" else (float("nan"),) * 3
+        base = ms["official" if policy is not None else "naive"][0]
         print(
-            f"{n:>12} {f'{cached:.1f} ({cached_min:.1f})':>16} {f'{naive:.1f} ({naive_min:.1f})':>16} "
-            f"{naive / cached:>8.2f}x {diff:>10.2e}"
+            f"\nN = {n}: max |ours - {'official' if policy is not None else 'naive'}| = {diff:.2e} "
+            f"(samples up to {reference.abs().max().item():.1f})"
         )
-    predictor_latency(device, args.warmup, args.runs, args.sample_times)
+        for name, (median, low) in ms.items():
+            line = f"  {name:>8}: {median:8.1f} ms (min {low:7.1f})  {median / base:5.3f}x"
+            if name == "ours":
+                line += f"  {ours_bytes / (median / 1e3) / 1e9:5.1f} GB/s of weights"
+            elif name in ("official", "naive"):
+                line += f"  {official_bytes / (median / 1e3) / 1e9:5.1f} GB/s of weights"
+            print(line)
+        if device.type == "cpu":
+            print(f"  ours, profiler self time: GEMM {gemm:.0%}, attention {attention:.0%}, rest {rest:.0%}")
+    if not args.skip_e2e:
+        predictor_latency(device, args.warmup, args.runs, args.sample_times)
 
 
 def predictor_latency(device: torch.device, warmup: int, runs: int, sample_times: list[int]) -> None:

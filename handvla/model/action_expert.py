@@ -7,13 +7,19 @@ weights load strictly (:meth:`ActionExpert.from_official_state_dict`).
 
 Sampling (:meth:`ActionExpert.sample`) is DDIM with classifier-free guidance. Everything that does not
 depend on the noisy actions — the cognition/null-condition and state embeddings, the timestep
-embeddings and all adaLN modulations of all steps — is computed once per call in batched matmuls;
-each step only embeds the actions and runs the attention/MLP stacks.
+embeddings and all adaLN modulations of all steps (with ``1 + scale`` folded in) — is computed once
+per call in batched matmuls; each step only embeds the actions and runs the attention/MLP stacks, both
+CFG branches in one batch. On a CPU float32 build the per-step linears run on oneDNN copies of the
+weights laid out once (:class:`~handvla.model.dit_layers.InferenceLinear`, fc1 fused with its GELU), and
+the norms, attention and residual updates between them run on one thread (they are too small to gain
+from a parallel region); attention is SDPA with ``is_causal``. ``benchmarks/action_expert.py`` times it
+against the official sampler.
 """
 
 from __future__ import annotations
 
 import re
+import weakref
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
@@ -25,13 +31,15 @@ from handvla.actions.layout import CHUNK, UNIFIED_ACTION_DIM, UNIFIED_STATE_DIM,
 from handvla.model.diffusion import NoiseSchedule, ddim_sample_loop, ddim_steps, diffusion_loss
 from handvla.model.dit_layers import (
     ActionEmbedder,
+    BlockLinears,
     ConditionEmbedder,
     DiTBlock,
     FinalLayer,
+    InferenceLinear,
     QKNorm,
     StateEmbedder,
     TimestepEmbedder,
-    causal_mask,
+    single_thread,
 )
 
 OFFICIAL_PREFIX = "act_model.net."
@@ -229,9 +237,8 @@ class ActionExpert(nn.Module):
             ε̂ for the action tokens ``[N, C, A]``.
         """
         x = torch.cat([z_emb, s_emb, x_emb], dim=1) + self.positional_embedding
-        mask = causal_mask(x.shape[1], x.device, x.dtype)
         for block, mod in zip(self.blocks, block_mods, strict=True):
-            x = block.forward_modulated(x, mod, mask)
+            x = block.forward_modulated(x, mod)
         return self.final_layer.forward_modulated(x[:, 2:], final_mod)
 
     def predict_noise(
@@ -338,8 +345,9 @@ class ActionExpert(nn.Module):
             noise: the initial x_T ``[N, 16, 192]`` (shared by both CFG branches); drawn from
                 ``generator`` when omitted.
             cache_condition: compute condition/state/timestep embeddings and all adaLN modulations once
-                (default). ``False`` recomputes everything with :meth:`predict_noise` at every step,
-                as the official loop does (reference/benchmark baseline; same result to float rounding).
+                and run the steps on the inference layout of the weights (default; see the module
+                docstring). ``False`` recomputes everything with :meth:`predict_noise` at every step, as
+                the official loop does (reference/benchmark baseline; same result to float rounding).
 
         Returns:
             actions ``[N, 16, 192]`` multiplied by the action mask (normalised units). Never drops
@@ -379,17 +387,56 @@ class ActionExpert(nn.Module):
 
             return ddim_sample_loop(eps_naive, noise, steps) * amask
 
+        linears, final_linear = self._inference_linears()
         z_emb = self.z_embedder.linear(z_raw)  # [M, 1, H], M = reps·N
         s_emb = self.embed_state(state, state_mask).repeat(reps, 1, 1)
         c_all = z_emb[None, :, 0] + self.t_embedder(t_all)[:, None]  # [S, M, H]
-        block_mods = [block.modulation(c_all) for block in self.blocks]  # each [S, M, 6H]
-        final_mods = self.final_layer.modulation(c_all)  # [S, M, 2H]
+        block_mods = [_one_plus_scale(block.modulation(c_all), 6, (1, 4)) for block in self.blocks]
+        final_mods = _one_plus_scale(self.final_layer.modulation(c_all), 2, (1,))  # [S, M, 2, H]
+        positions = self.positional_embedding
+        prefix = torch.cat([z_emb, s_emb], dim=1) + positions[:2]  # condition and state tokens [M, 2, H]
+        action_pos = positions[2:]
 
-        def eps_cached(i: int, x: Tensor) -> Tensor:
-            x_emb = self.x_embedder(x, amask).repeat(reps, 1, 1)
-            return combine(self._denoise(x_emb, z_emb, s_emb, [m[i] for m in block_mods], final_mods[i]))
+        def eps_fast(i: int, x: Tensor) -> Tensor:
+            with single_thread(device):  # 16·N rows: see single_thread
+                tokens = torch.empty(reps * n, *positions.shape, dtype=dtype, device=device)
+                tokens[:, :2] = prefix
+                torch.add(self.x_embedder(x, amask), action_pos, out=tokens[:n, 2:])
+                if guided:
+                    tokens[n:, 2:] = tokens[:n, 2:]
+            for block, mods, block_linears in zip(self.blocks, block_mods, linears, strict=True):
+                tokens = block.forward_inference(tokens, mods[i], block_linears)
+            return combine(self.final_layer.forward_inference(tokens[:, 2:], final_mods[i], final_linear))
 
-        return ddim_sample_loop(eps_cached, noise, steps) * amask
+        return ddim_sample_loop(eps_fast, noise, steps) * amask
+
+    def _inference_linears(self) -> tuple[list[BlockLinears], InferenceLinear]:
+        """The :class:`InferenceLinear` copies of the per-step linears (blocks and output layer), made on
+        the first call and again whenever a parameter was replaced or changed in place (its storage or
+        version counter differs: loading, an optimiser step, ``.to()``), so sampling never uses stale
+        weights. With oneDNN the copies double the memory of those weights while the expert lives; kept
+        outside the module (a weak-keyed table), copying, pickling and state dicts never see them."""
+        key = tuple((p.data_ptr(), p._version, p.dtype, p.device) for p in self.parameters())
+        cached = _INFERENCE_LINEARS.get(self)
+        if cached is None or cached[0] != key:
+            rows = 2 * self.config.num_tokens  # one observation, both CFG branches
+            linears = [BlockLinears.of(block, rows) for block in self.blocks]
+            cached = (key, linears, InferenceLinear(self.final_layer.linear, rows))
+            _INFERENCE_LINEARS[self] = cached
+        return cached[1], cached[2]
+
+
+_INFERENCE_LINEARS: weakref.WeakKeyDictionary[
+    ActionExpert, tuple[tuple[Any, ...], list[BlockLinears], InferenceLinear]
+] = weakref.WeakKeyDictionary()
+
+
+def _one_plus_scale(mod: Tensor, chunks: int, scale_chunks: tuple[int, ...]) -> Tensor:
+    """adaLN modulations ``[..., chunks·H]`` → ``[..., chunks, H]`` with 1 added to the scale chunks, so
+    that each step modulates with one ``addcmul`` (``shift + norm(x)·(1 + scale)``)."""
+    mod = mod.unflatten(-1, (chunks, -1))
+    mod[..., scale_chunks, :] += 1
+    return mod
 
 
 # ---------------------------------------------------------------------- official state dicts

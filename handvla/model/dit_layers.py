@@ -7,7 +7,10 @@ breaks strict loading of the released weights.
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -28,9 +31,58 @@ def modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
     return x * (1 + scale.unsqueeze(1)) + shift.unsqueeze(1)
 
 
-def causal_mask(length: int, device: torch.device, dtype: torch.dtype) -> Tensor:
-    """Additive ``[length, length]`` mask: 0 on and below the diagonal, −inf strictly above."""
-    return torch.full((length, length), float("-inf"), device=device, dtype=dtype).triu(1)
+class InferenceLinear:
+    """An ``nn.Linear`` laid out for inference: oneDNN's blocked weight layout on CPU float32.
+
+    ``torch.nn.functional.linear`` repacks the weight on every call, and at the sampler's few rows (2
+    CFG branches × 18 tokens per observation) MKL's small-GEMM path also leaves a core idle; a weight
+    reordered once (``torch.ops.mkldnn._reorder_linear_weight``) feeds oneDNN's matmul, which threads
+    small row counts and fuses the tanh-GELU of the MLP. Elsewhere (CUDA, float64, builds without
+    oneDNN) it is plain ``F.linear``. The reordered copy is a snapshot: rebuild it when the weights change.
+    """
+
+    def __init__(self, linear: nn.Linear, rows_hint: int) -> None:
+        """``rows_hint``: typical number of input rows (oneDNN picks the blocking from it)."""
+        self.weight = linear.weight.detach()
+        self.bias = None if linear.bias is None else linear.bias.detach()
+        self.packed = (
+            torch.ops.mkldnn._reorder_linear_weight(self.weight, rows_hint)
+            if onednn_linear_available(self.weight)
+            else None
+        )
+
+    def __call__(self, x: Tensor, gelu_tanh: bool = False) -> Tensor:
+        """``[..., in]`` → ``[..., out]``, followed by GELU(tanh) when ``gelu_tanh``."""
+        if self.packed is not None:
+            attr, algorithm = ("gelu", "tanh") if gelu_tanh else ("none", "")
+            return torch.ops.mkldnn._linear_pointwise(x, self.packed, self.bias, attr, [], algorithm)
+        out = F.linear(x, self.weight, self.bias)
+        return F.gelu(out, approximate="tanh") if gelu_tanh else out
+
+
+@contextlib.contextmanager
+def single_thread(device: torch.device) -> Iterator[None]:
+    """Run the enclosed CPU ops on one intra-op thread, then restore the thread count.
+
+    The sampler's norms, attention and residual updates touch 36–144 rows of 768: less work than one
+    wake-up of an idle OpenMP worker, which each parallel region pays (and far more when other processes
+    hold the cores), while its GEMMs still gain from every thread. No-op off the CPU or at one thread.
+    """
+    threads = torch.get_num_threads()
+    if device.type != "cpu" or threads == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def onednn_linear_available(weight: Tensor) -> bool:
+    """Whether :class:`InferenceLinear` can use oneDNN for ``weight`` (CPU, float32, oneDNN build)."""
+    on_cpu_fp32 = weight.device.type == "cpu" and weight.dtype == torch.float32
+    return on_cpu_fp32 and torch.backends.mkldnn.is_available()
 
 
 class HeadRMSNorm(nn.Module):
@@ -86,14 +138,18 @@ class CausalSelfAttention(nn.Module):
         self.k_norm = HeadRMSNorm(self.head_dim, variant=qk_norm)
         self.proj = nn.Linear(hidden, hidden)
 
-    def forward(self, x: Tensor, attn_mask: Tensor) -> Tensor:
-        """x ``[N, L, H]``, additive attn_mask ``[L, L]`` → ``[N, L, H]``."""
-        n, length, hidden = x.shape
-        qkv = self.qkv(x).reshape(n, length, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv.unbind(0)  # each [N, heads, L, head_dim]
-        q, k = self.q_norm(q), self.k_norm(k)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
-        return self.proj(out.transpose(1, 2).reshape(n, length, hidden))
+    def forward(self, x: Tensor) -> Tensor:
+        """x ``[N, L, H]`` → ``[N, L, H]``; token i attends to tokens 0..i."""
+        return self.proj(self.mix(self.qkv(x)))
+
+    def mix(self, qkv: Tensor) -> Tensor:
+        """The projected q, k, v ``[N, L, 3H]`` → per-head QK-normed causal attention ``[N, L, H]``
+        (before ``proj``); the causal mask is SDPA's ``is_causal`` flag, never a tensor."""
+        n, length, _ = qkv.shape
+        q, k, v = qkv.view(n, length, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
+        q, k = self.q_norm(q), self.k_norm(k)  # each [N, heads, L, head_dim]
+        out = F.scaled_dot_product_attention(q, k, v, is_causal=True)
+        return out.transpose(1, 2).reshape(n, length, self.num_heads * self.head_dim)
 
 
 class Mlp(nn.Module):
@@ -128,15 +184,52 @@ class DiTBlock(nn.Module):
         """Conditioning ``c`` ``[..., H]`` → the six modulation vectors ``[..., 6H]``."""
         return self.adaLN_modulation(c)
 
-    def forward_modulated(self, x: Tensor, mod: Tensor, attn_mask: Tensor) -> Tensor:
+    def forward_modulated(self, x: Tensor, mod: Tensor) -> Tensor:
         """x ``[N, L, H]`` with precomputed ``mod`` ``[N, 6H]`` → ``[N, L, H]``."""
         shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = mod.chunk(6, dim=-1)
-        x = x + gate_msa.unsqueeze(1) * self.attn(modulate(self.norm1(x), shift_msa, scale_msa), attn_mask)
+        x = x + gate_msa.unsqueeze(1) * self.attn(modulate(self.norm1(x), shift_msa, scale_msa))
         return x + gate_mlp.unsqueeze(1) * self.mlp(modulate(self.norm2(x), shift_mlp, scale_mlp))
 
-    def forward(self, x: Tensor, c: Tensor, attn_mask: Tensor) -> Tensor:
+    def forward_inference(self, x: Tensor, mod: Tensor, linears: BlockLinears) -> Tensor:
+        """The same block for sampling, on a fresh ``x`` ``[N, L, H]`` that it updates in place.
+
+        ``mod`` ``[N, 6, H]`` holds the six modulation vectors with ``1 + scale`` already added (once per
+        call, not per step); ``linears`` are the block's :class:`InferenceLinear` copies.
+        """
+        hidden = x.shape[-1]
+        shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = mod[:, None].unbind(2)
+        with single_thread(x.device):
+            h = torch.addcmul(shift_msa, F.layer_norm(x, (hidden,), eps=self.norm1.eps), scale_msa)
+        qkv = linears.qkv(h)
+        with single_thread(x.device):
+            mixed = self.attn.mix(qkv)
+        attended = linears.proj(mixed)
+        with single_thread(x.device):
+            x.addcmul_(gate_msa, attended)
+            h = torch.addcmul(shift_mlp, F.layer_norm(x, (hidden,), eps=self.norm2.eps), scale_mlp)
+        out = linears.fc2(linears.fc1(h, gelu_tanh=True))
+        with single_thread(x.device):
+            return x.addcmul_(gate_mlp, out)
+
+    def forward(self, x: Tensor, c: Tensor) -> Tensor:
         """x ``[N, L, H]``, conditioning c ``[N, H]`` → ``[N, L, H]``."""
-        return self.forward_modulated(x, self.modulation(c), attn_mask)
+        return self.forward_modulated(x, self.modulation(c))
+
+
+@dataclass(frozen=True)
+class BlockLinears:
+    """The :class:`InferenceLinear` copies of one :class:`DiTBlock`'s four token-wise linears."""
+
+    qkv: InferenceLinear
+    proj: InferenceLinear
+    fc1: InferenceLinear
+    fc2: InferenceLinear
+
+    @classmethod
+    def of(cls, block: DiTBlock, rows_hint: int) -> BlockLinears:
+        """Copies of ``block``'s attention and MLP linears."""
+        linears = (block.attn.qkv, block.attn.proj, block.mlp.fc1, block.mlp.fc2)
+        return cls(*(InferenceLinear(linear, rows_hint) for linear in linears))
 
 
 class FinalLayer(nn.Module):
@@ -156,6 +249,14 @@ class FinalLayer(nn.Module):
         """x ``[N, L, H]``, ``mod`` ``[N, 2H]`` → ``[N, L, out]``."""
         shift, scale = mod.chunk(2, dim=-1)
         return self.linear(modulate(self.norm_final(x), shift, scale))
+
+    def forward_inference(self, x: Tensor, mod: Tensor, linear: InferenceLinear) -> Tensor:
+        """x ``[N, L, H]``, ``mod`` ``[N, 2, H]`` = (shift, 1 + scale), ``linear`` the copy of
+        ``self.linear`` → ``[N, L, out]``."""
+        shift, scale = mod[:, None].unbind(2)
+        with single_thread(x.device):
+            h = torch.addcmul(shift, F.layer_norm(x, x.shape[-1:], eps=self.norm_final.eps), scale)
+        return linear(h)
 
     def forward(self, x: Tensor, c: Tensor) -> Tensor:
         """x ``[N, L, H]``, c ``[N, H]`` → ``[N, L, out]``."""

@@ -306,3 +306,39 @@ def test_from_official_state_dict_errors() -> None:
         ActionExpert.from_official_state_dict(extra)
     with pytest.raises(StateDictMismatchError, match="not an official DiT state dict"):
         ActionExpert.from_official_state_dict({"backbone.x": torch.zeros(1)})
+
+
+def test_official_expert_sample_matches_float64_reference() -> None:
+    """The default sampler of an expert built by from_official_state_dict (oneDNN-laid-out linears on a
+    CPU float32 build, single-threaded small ops) computes the official loop's formula: it agrees with
+    a float64 run of that loop on the same noise to float32 rounding."""
+    model = ActionExpert.from_official_state_dict(_official_sd(_expert())).eval()
+    _, amask, _, cog, state, smask = _inputs(2)
+    noise = torch.randn(2, 16, 192, generator=torch.Generator().manual_seed(11))
+    got = model.sample(cog, state, smask, amask, noise=noise)
+    linears, final = model._inference_linears()
+    onednn = torch.backends.mkldnn.is_available()
+    assert all((lin.packed is not None) == onednn for lin in (linears[0].qkv, linears[-1].fc2, final))
+    model64 = copy.deepcopy(model).double()  # the float64 copy falls back to F.linear
+    cog, state, amask64, noise = cog.double(), state.double(), amask.double(), noise.double()
+    with torch.no_grad():
+        ref = _manual_sample(model64, cog, state, smask, amask64, noise, 5.0)
+    assert got.dtype == torch.float32 and ref.abs().max() > 1.0
+    assert_equal_up_to_rounding(got, ref, _sampling_passes(5.0))
+
+
+def test_inference_linears_follow_weight_changes() -> None:
+    """Changing a weight in place (an optimiser step) or loading new weights rebuilds the sampler's
+    weight copies: sampling never uses stale weights."""
+    model = _expert()
+    _, amask, _, cog, state, smask = _inputs(2)
+    noise = torch.randn(2, 16, 192, generator=torch.Generator().manual_seed(3))
+    before = model.sample(cog, state, smask, amask, noise=noise)
+    with torch.no_grad():
+        model.blocks[1].mlp.fc1.weight.mul_(1.5)
+    changed = model.sample(cog, state, smask, amask, noise=noise)
+    fresh = copy.deepcopy(model)  # deep copies of a sampled expert work and start without copies
+    torch.testing.assert_close(fresh.sample(cog, state, smask, amask, noise=noise), changed, rtol=0, atol=0)
+    assert not torch.allclose(changed, before)
+    model.load_state_dict(_expert(seed=0).state_dict())
+    torch.testing.assert_close(model.sample(cog, state, smask, amask, noise=noise), before, rtol=0, atol=0)
