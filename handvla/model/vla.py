@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -237,14 +238,8 @@ class VLA(nn.Module):
         """Processor inputs of one observation (short side resized to 224 first, as the official)."""
         if self.processor is None:
             raise ValueError("this model has no processor (tokenizer + image processor)")
-        if isinstance(image, np.ndarray):
-            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-                raise ValueError(
-                    f"image must be an (H, W, 3) uint8 RGB array, got {image.dtype} {image.shape}"
-                )
-            image = Image.fromarray(np.ascontiguousarray(image))
         batch = collate_vlm(
-            [process_sample(self.processor, resize_short_side(image.convert("RGB")), instruction)]
+            [process_sample(self.processor, resize_short_side(_rgb_image(image)), instruction)]
         )
         return {k: v.to(self.device) for k, v in batch.items()}
 
@@ -270,45 +265,44 @@ class VLA(nn.Module):
         ``[sample_times, 16, 192]``; without it ``seed`` seeds noise drawn on the CPU (the same
         chunks from one seed on every device, to the device's rounding), else the device's global RNG.
         A non-finite cognition feature (float16 overflow) and a CUDA out-of-memory error raise
-        `handvla.model.devices.DeviceError`.
+        `handvla.model.devices.DeviceError`. One observation is a batch of one
+        (`predict_action_batch`).
         """
-        parse_instruction(instruction)
-        state = _vector(state, (UNIFIED_STATE_DIM,), "state", np.float32)
-        state_mask = _vector(state_mask, (UNIFIED_STATE_DIM,), "state_mask", bool)
-        action_mask = _vector(action_mask, (CHUNK, UNIFIED_ACTION_DIM), "action_mask", bool)
-        fov = _vector(fov, (2,), "fov", np.float32)
-        if not np.all((fov > 0.05) & (fov < np.pi)):
-            raise ValueError(
-                f"fov must be (horizontal, vertical) in radians within (0, π), got {fov} (degrees?)"
-            )
-        if sample_times < 1:
-            raise ValueError(f"sample_times must be >= 1, got {sample_times}")
-        k = sample_times
-        shape = (k, CHUNK, UNIFIED_ACTION_DIM)
-        if noise is None and seed is not None:
-            # drawn on the CPU, so that a seed gives the same noise (and chunks) on every device
-            noise = torch.randn(shape, generator=torch.Generator().manual_seed(int(seed)))
-        if noise is not None and tuple(noise.shape) != shape:
-            raise ValueError(f"noise must be {list(shape)}, got {list(noise.shape)}")
+        query = ActionQuery(
+            image, instruction, state, state_mask, action_mask, fov, sample_times, noise, seed
+        )
+        return self.predict_action_batch([query], num_ddim_steps, cfg_scale)[0]
+
+    @torch.no_grad()
+    def predict_action_batch(
+        self, queries: Sequence[ActionQuery], num_ddim_steps: int = 10, cfg_scale: float = 5.0
+    ) -> list[np.ndarray]:
+        """`predict_action` for several observations at once: chunks ``[q.sample_times, 16, 192]``
+        per query, in order, bit-identical to one `predict_action` call per query.
+
+        Each query's noise is drawn as `predict_action` draws it (its own seed on the CPU; without a
+        seed the device's global RNG, in query order, so the stream matches consecutive calls). The
+        VLM pass runs once per observation: batched backbone GEMMs round differently from single ones
+        (a few float32 ulps in the cognition feature, which CFG amplifies), so batching it would
+        break the bit-identity. All chunks of all queries are then sampled by one `ActionExpert.sample`
+        call, whose rows are independent (the batch dimension does not change any row's result).
+        All queries are checked before anything runs; the first bad one raises ``ValueError``.
+        """
+        checked = [_checked_query(q) for q in queries]
+        if not checked:
+            return []
         try:
-            return self._predict_chunks(
-                image, instruction, state, state_mask, action_mask, fov, num_ddim_steps, cfg_scale, k, noise
-            )
+            return self._predict_chunks(checked, num_ddim_steps, cfg_scale)
         except torch.cuda.OutOfMemoryError as exc:
             from handvla.model.devices import out_of_memory_error
 
             raise out_of_memory_error(self.device, "predicting", exc) from None
 
-    def _predict_chunks(
-        self, image: np.ndarray | Image.Image, instruction: str, state: np.ndarray, state_mask: np.ndarray,
-        action_mask: np.ndarray, fov: np.ndarray, num_ddim_steps: int, cfg_scale: float, k: int,
-        noise: np.ndarray | Tensor | None,
-    ) -> np.ndarray:  # fmt: skip
-        """`predict_action` on checked inputs: one VLM pass in the backbone's dtype, the cognition
-        feature cast to the DiT's float32, ``k`` chunks sampled there."""
-        inputs = self.encode_observation(image, instruction)
-        device = self.device
-        fov_t = torch.as_tensor(fov, device=device)[None]
+    def _cognition_of(self, query: ActionQuery) -> Tensor:
+        """The cognition feature ``[1, H]`` of one checked query: one VLM pass in the backbone's dtype,
+        `DeviceError` when it is not finite."""
+        inputs = self.encode_observation(query.image, query.instruction)
+        fov_t = torch.as_tensor(query.fov, device=self.device)[None]
         cognition = self.cognition(
             inputs["pixel_values"], inputs["input_ids"], inputs["attention_mask"], fov_t
         )
@@ -322,22 +316,97 @@ class VLA(nn.Module):
                 f"the backbone's cognition feature is not finite in {str(self.dtype).removeprefix('torch.')}"
                 f"{hint}"
             )
-        dtype = next(self.action_expert.parameters()).dtype
+        return cognition
 
-        def tile(x: np.ndarray, dt: torch.dtype) -> Tensor:
-            t = torch.as_tensor(x, device=device).to(dt)
-            return t.unsqueeze(0).expand(k, *t.shape).contiguous()
+    def _predict_chunks(
+        self, queries: list[ActionQuery], num_ddim_steps: int, cfg_scale: float
+    ) -> list[np.ndarray]:
+        """`predict_action_batch` on checked queries: the VLM pass of each, the cognition features cast
+        to the DiT's float32, each repeated ``sample_times`` times, and every chunk sampled at once."""
+        device = self.device
+        dtype = next(self.action_expert.parameters()).dtype
+        noises = []
+        for q in queries:  # drawn before any model call, in query order (see predict_action_batch)
+            shape = (q.sample_times, CHUNK, UNIFIED_ACTION_DIM)
+            if q.noise is not None:
+                noise = torch.as_tensor(q.noise)
+            elif q.seed is not None:
+                # drawn on the CPU, so that a seed gives the same noise (and chunks) on every device
+                noise = torch.randn(shape, generator=torch.Generator().manual_seed(int(q.seed)))
+            else:
+                noise = torch.randn(shape, device=device, dtype=dtype)
+            noises.append(noise.to(device=device, dtype=dtype))
+        cognition = torch.cat([self._cognition_of(q).to(dtype).expand(q.sample_times, -1) for q in queries])
+
+        def tiled(name: str) -> Tensor:
+            return torch.cat(
+                [
+                    torch.as_tensor(getattr(q, name), device=device)
+                    .to(dtype)
+                    .unsqueeze(0)
+                    .expand(q.sample_times, *np.shape(getattr(q, name)))
+                    for q in queries
+                ]
+            )
 
         chunks = self.action_expert.sample(
-            cognition.to(dtype).expand(k, -1),
-            tile(state, dtype),
-            tile(state_mask, dtype),
-            tile(action_mask, dtype),
+            cognition,
+            tiled("state"),
+            tiled("state_mask"),
+            tiled("action_mask"),
             num_steps=num_ddim_steps,
             cfg_scale=cfg_scale,
-            noise=None if noise is None else torch.as_tensor(noise).to(device=device, dtype=dtype),
+            noise=torch.cat(noises),
         )
-        return chunks.float().cpu().numpy()
+        out = chunks.float().cpu().numpy()
+        return np.split(out, np.cumsum([q.sample_times for q in queries])[:-1])
+
+
+@dataclass(frozen=True)
+class ActionQuery:
+    """One observation of `VLA.predict_action_batch`; the fields are `VLA.predict_action`'s arguments
+    (``state`` / ``state_mask`` ``[212]``, ``action_mask`` ``[16, 192]``, ``fov`` ``[2]`` rad,
+    ``noise`` ``[sample_times, 16, 192]`` or a ``seed``)."""
+
+    image: np.ndarray | Image.Image
+    instruction: str
+    state: np.ndarray
+    state_mask: np.ndarray
+    action_mask: np.ndarray
+    fov: np.ndarray
+    sample_times: int = 1
+    noise: np.ndarray | Tensor | None = None
+    seed: int | None = None
+
+
+def _rgb_image(image: np.ndarray | Image.Image) -> Image.Image:
+    """An RGB PIL image from an ``(H, W, 3)`` uint8 array or any PIL image, else ``ValueError``."""
+    if isinstance(image, np.ndarray):
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"image must be an (H, W, 3) uint8 RGB array, got {image.dtype} {image.shape}")
+        image = Image.fromarray(np.ascontiguousarray(image))
+    return image.convert("RGB")
+
+
+def _checked_query(q: ActionQuery) -> ActionQuery:
+    """``q`` with its arrays checked and cast (``ValueError`` naming the first problem)."""
+    parse_instruction(q.instruction)
+    fov = _vector(q.fov, (2,), "fov", np.float32)
+    if not np.all((fov > 0.05) & (fov < np.pi)):
+        raise ValueError(f"fov must be (horizontal, vertical) in radians within (0, π), got {fov} (degrees?)")
+    if q.sample_times < 1:
+        raise ValueError(f"sample_times must be >= 1, got {q.sample_times}")
+    shape = (q.sample_times, CHUNK, UNIFIED_ACTION_DIM)
+    if q.noise is not None and tuple(q.noise.shape) != shape:
+        raise ValueError(f"noise must be {list(shape)}, got {list(q.noise.shape)}")
+    return dataclasses.replace(
+        q,
+        image=_rgb_image(q.image),
+        state=_vector(q.state, (UNIFIED_STATE_DIM,), "state", np.float32),
+        state_mask=_vector(q.state_mask, (UNIFIED_STATE_DIM,), "state_mask", bool),
+        action_mask=_vector(q.action_mask, (CHUNK, UNIFIED_ACTION_DIM), "action_mask", bool),
+        fov=fov,
+    )
 
 
 def _vector(x: Any, shape: tuple[int, ...], name: str, dtype: Any) -> np.ndarray:

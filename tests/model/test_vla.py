@@ -1,3 +1,4 @@
+import dataclasses
 import os
 
 import numpy as np
@@ -8,6 +9,7 @@ from tiny_inputs import INSTRUCTION, observation
 
 from handvla.model import VLA
 from handvla.model.checkpoints import CheckpointError, import_official, init_model
+from handvla.model.vla import ActionQuery
 
 
 def test_predict_action_shapes_masks_and_seeds(tiny):
@@ -174,3 +176,38 @@ def test_model_directory_modes_follow_the_umask(tiny, tmp_path, umask):
         expected = (0o777 if entry.is_dir() else 0o666) & ~umask
         assert entry.stat().st_mode & 0o777 == expected, entry
     assert not list(tmp_path.glob(".m.*"))  # no temporary sibling left behind
+
+
+def test_batched_prediction_is_bit_identical_to_one_call_per_observation(tiny):
+    instructions = [INSTRUCTION, "Left hand: Hold the big red box firmly. Right hand: None.", INSTRUCTION]
+    queries = []
+    for i, (instruction, k) in enumerate(zip(instructions, (1, 3, 2), strict=True)):
+        image, state, state_mask, action_mask, fov = observation(i, size=(368 + 40 * i, 480))
+        queries.append(ActionQuery(image, instruction, state, state_mask, action_mask, fov, k, seed=10 + i))
+    noise = torch.randn(2, 16, 192, generator=torch.Generator().manual_seed(5))
+    queries.append(dataclasses.replace(queries[0], sample_times=2, noise=noise, seed=None))
+    batched = tiny.predict_action_batch(queries, num_ddim_steps=3)
+    assert [b.shape for b in batched] == [(1, 16, 192), (3, 16, 192), (2, 16, 192), (2, 16, 192)]
+    for query, chunks in zip(queries, batched, strict=True):
+        fields = {f.name: getattr(query, f.name) for f in dataclasses.fields(query)}
+        single = tiny.predict_action(**fields, num_ddim_steps=3)
+        np.testing.assert_array_equal(chunks, single)
+    assert not np.array_equal(batched[0][0], batched[2][0])  # own seeds, own observations
+
+    # without seeds, the device's global RNG gives the batch the stream of consecutive calls
+    unseeded = [dataclasses.replace(q, seed=None, noise=None) for q in queries[:3]]
+    torch.manual_seed(3)
+    batched = tiny.predict_action_batch(unseeded, num_ddim_steps=3)
+    torch.manual_seed(3)
+    for query, chunks in zip(unseeded, batched, strict=True):
+        fields = {f.name: getattr(query, f.name) for f in dataclasses.fields(query)}
+        np.testing.assert_array_equal(chunks, tiny.predict_action(**fields, num_ddim_steps=3))
+
+
+def test_batched_prediction_checks_every_query_first(tiny):
+    image, state, state_mask, action_mask, fov = observation()
+    good = ActionQuery(image, INSTRUCTION, state, state_mask, action_mask, fov)
+    bad = dataclasses.replace(good, fov=np.array([70.0, 50.0]))
+    with pytest.raises(ValueError, match="radians"):
+        tiny.predict_action_batch([good, bad])
+    assert tiny.predict_action_batch([]) == []
