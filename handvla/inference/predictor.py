@@ -1,5 +1,6 @@
 """High-level prediction over raw (un-normalised) states: the deployment recipe of the official
-single-image script (spec §6) and of the robot readme (spec §4.2) around `VLA.predict_action`.
+single-image script (spec §6) and of the robot readme (spec §4.2) around `VLA.predict_action_batch`
+(one observation or a batch: `Predictor.predict_batch`, `Predictor.predict_prepared`).
 
 * Human: raw 122-d state (``[L 51, βL 10, R 51, βR 10]``) + hand masks -> normalise with the model's
   human statistics -> `pad_human_state` (212) and `pad_actions` masks (16 x 192) -> predict ->
@@ -14,9 +15,10 @@ Dims of an inactive hand (action mask False) are set to 0 in the raw output.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from PIL import Image
@@ -28,6 +30,7 @@ from handvla.actions.normalization import Statistics
 from handvla.actions.trajectory import HandTrajectory, integrate_chunks
 from handvla.actions.unified import pad_actions, pad_human_state
 from handvla.inference.limits import MAX_IMAGE_ASPECT, MAX_IMAGE_SIDE, MIN_IMAGE_SIDE
+from handvla.model.action_query import ActionQuery
 
 MAX_SAMPLES = 64
 
@@ -46,6 +49,19 @@ class HumanPrediction:
     state: np.ndarray
     hand_mask: np.ndarray
     trajectories: dict[str, HandTrajectory]
+
+
+@dataclass(frozen=True)
+class PreparedObservation:
+    """A checked observation ready for the model: its ``kind`` (``"human"`` or ``"robot"``), the
+    normalised, padded model ``query``, the raw checked ``state`` (float64) and the per-step hand
+    ``action_mask`` ``(16, 2)`` that shapes the raw reply. Preparing is cheap and model-free, so a
+    server can check each request on its own before batching the good ones."""
+
+    kind: Literal["human", "robot"]
+    query: ActionQuery
+    state: np.ndarray
+    action_mask: np.ndarray
 
 
 def _array(x: Any, name: str) -> np.ndarray:
@@ -231,15 +247,104 @@ class Predictor:
             out["robot"] = self.embodiment.dim
         return out
 
-    def _predict(
-        self, image: Any, instruction: str, state212: np.ndarray, mask212: np.ndarray,
-        amask192: np.ndarray, fov: np.ndarray, samples: int, seed: int | None,
-    ) -> np.ndarray:  # fmt: skip
-        out = self.model.predict_action(
-            image, instruction, state212.astype(np.float32), mask212, amask192, fov,
-            num_ddim_steps=self.num_ddim_steps, cfg_scale=self.cfg_scale, sample_times=samples, seed=seed,
-        )  # fmt: skip
-        return np.asarray(out, dtype=np.float64)[:, :, :HUMAN_ACTION_DIM]
+    def prepare_human(
+        self,
+        image: Any,
+        instruction: str,
+        state: Any,
+        state_mask: Any,
+        action_mask: Any | None = None,
+        fov: Any = None,
+        samples: int = 1,
+        seed: int | None = None,
+    ) -> PreparedObservation:
+        """The checked, normalised and padded model query of a raw human observation (arguments as
+        `predict_human`), `InputError` naming the first problem."""
+        if self.human_statistics is None:
+            raise InputError("this model has no human statistics: it cannot take a 122-d human state")
+        image, instruction, state, state_mask, amask, fov, samples = _checked(
+            image, instruction, state, HUMAN_STATE_DIM, state_mask, action_mask, fov, samples
+        )
+        state212, mask212 = pad_human_state(self.human_statistics.normalize_state(state), state_mask)
+        _, amask192 = pad_actions(None, amask)
+        state212 = state212.astype(np.float32)
+        query = ActionQuery(image, instruction, state212, mask212, amask192, fov, samples, seed=seed)
+        return PreparedObservation("human", query, state, amask)
+
+    def prepare_robot(
+        self,
+        image: Any,
+        instruction: str,
+        state: Any,
+        state_mask: Any,
+        action_mask: Any | None = None,
+        fov: Any = None,
+        samples: int = 1,
+        seed: int | None = None,
+    ) -> PreparedObservation:
+        """The checked model query of a raw robot observation (arguments as `predict_robot`), mapped
+        to the human layout, `InputError` naming the first problem."""
+        if self.robot_statistics is None:
+            raise InputError(
+                f"this model has no robot statistics: it cannot take a {self.embodiment.dim}-d "
+                f"{self.embodiment.name} state (give robot statistics)"
+            )
+        emb = self.embodiment
+        image, instruction, state, state_mask, amask, fov, samples = _checked(
+            image, instruction, state, emb.dim, state_mask, action_mask, fov, samples
+        )
+        state212, mask212 = emb.state_to_human(self.robot_statistics.normalize_state(state), state_mask)
+        _, amask192 = emb.actions_to_human(np.zeros((CHUNK, emb.dim)), amask)
+        state212 = state212.astype(np.float32)
+        query = ActionQuery(image, instruction, state212, mask212, amask192, fov, samples, seed=seed)
+        return PreparedObservation("robot", query, state, amask)
+
+    def prepare(self, observation: dict[str, Any]) -> PreparedObservation:
+        """The model query of a server observation; the state's length picks human (122) or robot (36)."""
+        state = _array(observation.get("state"), "state")
+        seed = observation.get("seed")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
+            raise InputError(f"seed must be an integer, got {type(seed).__name__}")
+        kwargs = dict(
+            image=observation.get("image"),
+            instruction=observation.get("instruction"),
+            state=state,
+            state_mask=observation.get("state_mask"),
+            action_mask=observation.get("action_mask"),
+            fov=observation.get("fov"),
+            samples=observation.get("samples", 1),
+            seed=None if seed is None else int(seed),
+        )
+        if state.shape == (HUMAN_STATE_DIM,):
+            return self.prepare_human(**kwargs)
+        if state.shape == (self.embodiment.dim,):
+            return self.prepare_robot(**kwargs)
+        raise InputError(
+            f"state must have shape [{HUMAN_STATE_DIM}] (human) or [{self.embodiment.dim}] "
+            f"({self.embodiment.name}), got {list(state.shape)}"
+        )
+
+    def predict_prepared(self, prepared: Sequence[PreparedObservation]) -> list[np.ndarray]:
+        """Raw chunks of each prepared observation, in order, from one `VLA.predict_action_batch` call
+        (so bit-identical to predicting each alone): human ``[K, 16, 102]``, robot ``[K, 16, 36]``
+        float32, the dims of hands outside the action mask 0."""
+        if not prepared:
+            return []
+        outs = self.model.predict_action_batch(
+            [p.query for p in prepared], num_ddim_steps=self.num_ddim_steps, cfg_scale=self.cfg_scale
+        )
+        return [self._raw_actions(p, out) for p, out in zip(prepared, outs, strict=True)]
+
+    def _raw_actions(self, prepared: PreparedObservation, normalised: np.ndarray) -> np.ndarray:
+        """Normalised model chunks ``[K, 16, 192]`` -> raw chunks of ``prepared``'s kind."""
+        chunks = np.asarray(normalised, dtype=np.float64)[:, :, :HUMAN_ACTION_DIM]
+        if prepared.kind == "human":
+            actions, hand_dim = self.human_statistics.denormalize_action(chunks), HAND_DIM
+        else:
+            emb = self.embodiment
+            actions, hand_dim = self.robot_statistics.denormalize_action(emb.from_human(chunks)), emb.hand_dim
+        dims = np.repeat(prepared.action_mask, hand_dim, axis=-1)
+        return np.where(dims, actions, 0.0).astype(np.float32)
 
     def predict_human(
         self,
@@ -257,21 +362,13 @@ class Predictor:
         ``state`` ``(122,)`` raw, ``state_mask`` ``(2,)``, ``action_mask`` ``(2,)`` / ``(16, 2)``
         (the state mask when omitted), ``fov`` ``(2,)`` radians.
         """
-        if self.human_statistics is None:
-            raise InputError("this model has no human statistics: it cannot take a 122-d human state")
-        image, instruction, state, state_mask, amask, fov, samples = _checked(
-            image, instruction, state, HUMAN_STATE_DIM, state_mask, action_mask, fov, samples
+        prepared = self.prepare_human(image, instruction, state, state_mask, action_mask, fov, samples, seed)
+        actions = self.predict_prepared([prepared])[0]
+        hand_mask = prepared.action_mask.any(axis=0)
+        trajectories = integrate_chunks(actions, prepared.state, hand_mask)
+        return HumanPrediction(
+            actions=actions, state=prepared.state, hand_mask=hand_mask, trajectories=trajectories
         )
-        normalised = self.human_statistics.normalize_state(state)
-        state212, mask212 = pad_human_state(normalised, state_mask)
-        _, amask192 = pad_actions(None, amask)
-        chunks = self._predict(image, instruction, state212, mask212, amask192, fov, samples, seed)
-        actions = self.human_statistics.denormalize_action(chunks)
-        dims = np.repeat(amask, HAND_DIM, axis=-1)  # (16, 102)
-        actions = np.where(dims, actions, 0.0).astype(np.float32)
-        hand_mask = amask.any(axis=0)
-        trajectories = integrate_chunks(actions, state, hand_mask)
-        return HumanPrediction(actions=actions, state=state, hand_mask=hand_mask, trajectories=trajectories)
 
     def predict_robot(
         self,
@@ -285,44 +382,14 @@ class Predictor:
         seed: int | None = None,
     ) -> np.ndarray:
         """Raw robot chunks ``[K, 16, 2 * hand_dim]`` (36 for XHand) from a raw robot state."""
-        if self.robot_statistics is None:
-            raise InputError(
-                f"this model has no robot statistics: it cannot take a {self.embodiment.dim}-d "
-                f"{self.embodiment.name} state (give robot statistics)"
-            )
-        emb = self.embodiment
-        image, instruction, state, state_mask, amask, fov, samples = _checked(
-            image, instruction, state, emb.dim, state_mask, action_mask, fov, samples
-        )
-        normalised = self.robot_statistics.normalize_state(state)
-        state212, mask212 = emb.state_to_human(normalised, state_mask)
-        _, amask192 = emb.actions_to_human(np.zeros((CHUNK, emb.dim)), amask)
-        chunks = self._predict(image, instruction, state212, mask212, amask192, fov, samples, seed)
-        actions = self.robot_statistics.denormalize_action(emb.from_human(chunks))
-        dims = np.repeat(amask, emb.hand_dim, axis=-1)
-        return np.where(dims, actions, 0.0).astype(np.float32)
+        prepared = self.prepare_robot(image, instruction, state, state_mask, action_mask, fov, samples, seed)
+        return self.predict_prepared([prepared])[0]
 
     def predict(self, observation: dict[str, Any]) -> np.ndarray:
         """Raw chunks for a server observation; the state's length picks human (122) or robot (36)."""
-        state = _array(observation.get("state"), "state")
-        seed = observation.get("seed")
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
-            raise InputError(f"seed must be an integer, got {type(seed).__name__}")
-        kwargs = dict(
-            image=observation.get("image"),
-            instruction=observation.get("instruction"),
-            state=state,
-            state_mask=observation.get("state_mask"),
-            action_mask=observation.get("action_mask"),
-            fov=observation.get("fov"),
-            samples=observation.get("samples", 1),
-            seed=None if seed is None else int(seed),
-        )
-        if state.shape == (HUMAN_STATE_DIM,):
-            return self.predict_human(**kwargs).actions
-        if state.shape == (self.embodiment.dim,):
-            return self.predict_robot(**kwargs)
-        raise InputError(
-            f"state must have shape [{HUMAN_STATE_DIM}] (human) or [{self.embodiment.dim}] "
-            f"({self.embodiment.name}), got {list(state.shape)}"
-        )
+        return self.predict_prepared([self.prepare(observation)])[0]
+
+    def predict_batch(self, observations: Sequence[dict[str, Any]]) -> list[np.ndarray]:
+        """`predict` for several server observations with one model call; each result is bit-identical
+        to its own `predict` (`predict_prepared`). The first bad observation raises `InputError`."""
+        return self.predict_prepared([self.prepare(o) for o in observations])

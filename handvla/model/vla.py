@@ -35,6 +35,7 @@ from handvla.actions.instruction import parse_instruction
 from handvla.actions.layout import CHUNK, UNIFIED_ACTION_DIM, UNIFIED_STATE_DIM
 from handvla.actions.normalization import Statistics
 from handvla.model.action_expert import ActionExpert, ActionExpertConfig
+from handvla.model.action_query import ActionQuery
 from handvla.model.backbone import (
     COGNITION_TOKEN_ID,
     FovEncoder,
@@ -360,23 +361,6 @@ class VLA(nn.Module):
         )
         out = chunks.float().cpu().numpy()
         return np.split(out, np.cumsum([q.sample_times for q in queries])[:-1])
-
-
-@dataclass(frozen=True)
-class ActionQuery:
-    """One observation of `VLA.predict_action_batch`; the fields are `VLA.predict_action`'s arguments
-    (``state`` / ``state_mask`` ``[212]``, ``action_mask`` ``[16, 192]``, ``fov`` ``[2]`` rad,
-    ``noise`` ``[sample_times, 16, 192]`` or a ``seed``)."""
-
-    image: np.ndarray | Image.Image
-    instruction: str
-    state: np.ndarray
-    state_mask: np.ndarray
-    action_mask: np.ndarray
-    fov: np.ndarray
-    sample_times: int = 1
-    noise: np.ndarray | Tensor | None = None
-    seed: int | None = None
 
 
 def _rgb_image(image: np.ndarray | Image.Image) -> Image.Image:

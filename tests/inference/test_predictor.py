@@ -19,12 +19,19 @@ class FakeModel:
         self.calls = []
         self.value = value
 
-    def predict_action(self, image, instruction, state, state_mask, action_mask, fov, **kw):
-        self.calls.append(dict(state=state, state_mask=state_mask, action_mask=action_mask, fov=fov, **kw))
-        k = kw["sample_times"]
-        if self.value is not None:
-            return np.broadcast_to(self.value, (k, 16, 192)).astype(np.float32)
-        return np.ones((k, 16, 192), dtype=np.float32) * action_mask
+    def predict_action_batch(self, queries, num_ddim_steps, cfg_scale):
+        out = []
+        for q in queries:
+            self.calls.append(
+                dict(state=q.state, state_mask=q.state_mask, action_mask=q.action_mask, fov=q.fov,
+                     sample_times=q.sample_times, seed=q.seed)
+            )  # fmt: skip
+            k = q.sample_times
+            if self.value is not None:
+                out.append(np.broadcast_to(self.value, (k, 16, 192)).astype(np.float32))
+            else:
+                out.append(np.ones((k, 16, 192), dtype=np.float32) * q.action_mask)
+        return out
 
 
 def _stats(kind, rng):
@@ -167,3 +174,37 @@ def test_image_bounds_accept_the_limits():
     for h, w in [(MIN_IMAGE_SIDE, int(MIN_IMAGE_SIDE * MAX_IMAGE_ASPECT)), (MAX_IMAGE_SIDE, MAX_IMAGE_SIDE)]:
         check_image_size(h, w)
         check_image_size(w, h)
+
+
+def _server_observation(i, state_dim):
+    rng = np.random.default_rng(i)
+    return {
+        "image": rng.integers(0, 255, (120 + 8 * i, 160, 3), dtype=np.uint8),
+        "instruction": INSTR if i % 2 else "Left hand: Hold the box. Right hand: None.",
+        "state": rng.normal(size=state_dim).astype(np.float32) * 0.1,
+        "state_mask": np.array([i % 2 == 0, i % 2 == 1]),
+        "fov": FOV,
+        "samples": 1 + i % 3,
+        "seed": 100 + i,
+    }
+
+
+def test_batch_is_bit_identical_to_one_prediction_per_observation(tiny_model_dir):
+    pred = Predictor.from_pretrained(
+        tiny_model_dir,
+        robot_statistics=Statistics(np.zeros(36), np.ones(36), np.zeros(36), np.ones(36)),
+        num_ddim_steps=2,
+    )
+    observations = [_server_observation(i, 122 if i < 3 else 36) for i in range(5)]
+    batched = pred.predict_batch(observations)
+    for obs, actions in zip(observations, batched, strict=True):
+        single = pred.predict(obs)
+        assert actions.shape == (obs["samples"], 16, 102 if obs["state"].size == 122 else 36)
+        np.testing.assert_array_equal(actions, single)
+    human = pred.predict_human(
+        observations[1]["image"], INSTR, observations[1]["state"], [False, True], fov=FOV, samples=2, seed=101
+    )
+    np.testing.assert_array_equal(human.actions, batched[1])
+    assert pred.predict_batch([]) == []
+    with pytest.raises(InputError, match="samples"):
+        pred.predict_batch([observations[0], {**observations[1], "samples": 0}])
