@@ -13,6 +13,7 @@ import typer
 from handvla.cli.common import clean_errors, secret_option
 from handvla.cli.model_options import DEFAULT_DEVICE, DEFAULT_DTYPE, Device, Dtype
 from handvla.inference.limits import (
+    DEFAULT_BATCH_WAIT_MS,
     DEFAULT_IDLE_TIMEOUT_S,
     DEFAULT_MAX_INFLIGHT_BYTES,
     DEFAULT_MAX_MESSAGE_BYTES,
@@ -58,6 +59,17 @@ def serve(
         float, typer.Option(help="Seconds without a request after which a client is disconnected.")
     ] = DEFAULT_IDLE_TIMEOUT_S,
     workers: Annotated[int, typer.Option(help="Inference threads (requests beyond queue).")] = 1,
+    max_batch: Annotated[
+        int,
+        typer.Option(
+            help="Answer up to N concurrent requests with one model call (micro-batching; each client "
+            "still gets its own reply, seed and sample count). 1: each request alone."
+        ),
+    ] = 1,
+    batch_wait_ms: Annotated[
+        float,
+        typer.Option(help="With --max-batch > 1: how long a batch waits for more requests after its first."),
+    ] = DEFAULT_BATCH_WAIT_MS,
     max_connections: Annotated[
         int, typer.Option(help="Clients connected at once (one more is answered 503).")
     ] = 64,
@@ -92,6 +104,8 @@ def serve(
             max_connections=max_connections,
             idle_timeout=idle_timeout,
             openpi_chunks=openpi_chunks,
+            max_batch=max_batch,
+            batch_wait_ms=batch_wait_ms,
         )
         server = PolicyServer(predictor, config)
     if host not in ("127.0.0.1", "localhost", "::1") and token is None:

@@ -13,3 +13,4 @@ MAX_IMAGE_ASPECT = 8.0  # long side / short side
 DEFAULT_MAX_MESSAGE_BYTES = 16 << 20  # one request
 DEFAULT_MAX_INFLIGHT_BYTES = 256 << 20  # all requests being answered, each charged twice its size
 DEFAULT_IDLE_TIMEOUT_S = 300.0  # seconds without a request before a client is disconnected
+DEFAULT_BATCH_WAIT_MS = 2.0  # how long a micro-batch waits after its first request (--max-batch > 1)

@@ -42,28 +42,42 @@ metadata frame under ``limits``; the image bounds also under ``observation.image
 Decoding and the input checks run in a small thread pool of their own and inference in a pool of
 ``workers`` threads (one by default: requests queue), so the event loop keeps serving other clients
 and a bad request is answered without waiting for another client's inference.
+
+Micro-batching (``max_batch`` > 1, ``handvla serve --max-batch N --batch-wait-ms T``): checked requests
+of all clients join one queue; whenever an inference thread is free, the queue's first request and
+those that arrive within ``batch_wait_ms`` of it (at most ``max_batch``) go through one
+`Predictor.predict_prepared` call, whose results are bit-identical to predicting each alone (each
+request's own seed and sample count). Each reply goes to its own client, which sends its next request
+only after it (so replies stay in order). Requests of clients that disconnected while queued are
+dropped before the batch runs; a client that disconnects during its batch only loses its own reply.
+A batch that fails is retried one request at a time, so one request cannot fail the others. The
+default ``max_batch`` 1 answers each request on its own, as without batching.
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import hmac
 import http
 import logging
 import threading
 import time
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
+from websockets.protocol import State
 
 import handvla
 from handvla.actions.layout import CHUNK, HUMAN_ACTION_DIM, HUMAN_STATE_DIM
 from handvla.inference.limits import (
+    DEFAULT_BATCH_WAIT_MS,
     DEFAULT_IDLE_TIMEOUT_S,
     DEFAULT_MAX_INFLIGHT_BYTES,
     DEFAULT_MAX_MESSAGE_BYTES,
@@ -71,7 +85,7 @@ from handvla.inference.limits import (
     MAX_IMAGE_SIDE,
     MIN_IMAGE_SIDE,
 )
-from handvla.inference.predictor import MAX_SAMPLES, InputError, Predictor, check_image
+from handvla.inference.predictor import MAX_SAMPLES, InputError, Predictor, PreparedObservation, check_image
 from handvla.inference.wire import WireError, packb, unpackb
 
 log = logging.getLogger(__name__)
@@ -90,7 +104,9 @@ class ServerConfig:
     at least twice ``max_message_bytes``, so that one request of the largest size fits.
     ``max_connections``: clients connected at once (each holds up to one request in memory).
     ``idle_timeout``: seconds without a request after which a client is disconnected.
-    ``openpi_chunks``: reply ``actions`` ``(16, D)`` (one sample) instead of ``(K, 16, D)``."""
+    ``openpi_chunks``: reply ``actions`` ``(16, D)`` (one sample) instead of ``(K, 16, D)``.
+    ``max_batch``: requests answered by one model call (1: each alone); ``batch_wait_ms``: how long
+    after the first request of a batch the server waits for more (module doc)."""
 
     host: str = "127.0.0.1"
     port: int = 8000
@@ -101,6 +117,8 @@ class ServerConfig:
     max_connections: int = 64
     idle_timeout: float = DEFAULT_IDLE_TIMEOUT_S
     openpi_chunks: bool = False
+    max_batch: int = 1
+    batch_wait_ms: float = DEFAULT_BATCH_WAIT_MS
 
     def __post_init__(self) -> None:
         if self.max_message_bytes < 1 or self.max_inflight_bytes < 2 * self.max_message_bytes:
@@ -110,6 +128,9 @@ class ServerConfig:
             )
         if self.idle_timeout <= 0 or self.workers < 1 or self.max_connections < 1:
             raise ValueError("idle_timeout must be > 0, workers and max_connections >= 1")
+        if self.max_batch < 1 or self.batch_wait_ms < 0:
+            raise ValueError(f"max_batch must be >= 1 and batch_wait_ms >= 0, got {self.max_batch}, "
+                             f"{self.batch_wait_ms}")  # fmt: skip
 
 
 def observation_spec(predictor: Predictor) -> dict[str, Any]:
@@ -169,6 +190,7 @@ def server_metadata(predictor: Predictor, config: ServerConfig) -> dict[str, Any
             "max_inflight_bytes": config.max_inflight_bytes,
             "idle_timeout_s": config.idle_timeout,
             "max_connections": config.max_connections,
+            "max_batch": config.max_batch,
             "image": {"min_side": MIN_IMAGE_SIDE, "max_side": MAX_IMAGE_SIDE, "max_aspect": MAX_IMAGE_ASPECT},
         },
     }
@@ -195,6 +217,136 @@ def check_keys(observation: Any) -> dict[str, Any]:
     return {k.decode() if isinstance(k, bytes) else k: v for k, v in observation.items()}
 
 
+class ClientGone(Exception):
+    """The client of a queued request disconnected before its batch ran (the request was dropped)."""
+
+
+@dataclass
+class _Queued:
+    """A checked request waiting for its batch: ``arrived`` on the event loop's clock (s), the
+    ``future`` its handler awaits (actions, model ms, batch size)."""
+
+    prepared: PreparedObservation
+    connection: ServerConnection
+    arrived: float
+    future: asyncio.Future = field(repr=False)
+
+
+class MicroBatcher:
+    """Groups the checked requests of all clients into batches (module doc), on the event loop.
+
+    ``infer`` is `PolicyServer._infer` (run in ``executor``: the model call of a batch and its time);
+    at most ``workers`` batches run at once, and a batch is formed only when one of them is free, so
+    requests that queued behind a running batch go together into the next one without waiting again.
+    """
+
+    def __init__(
+        self,
+        infer: Any,
+        executor: concurrent.futures.Executor,
+        workers: int,
+        max_batch: int,
+        wait_s: float,
+    ):
+        self._infer = infer
+        self._executor = executor
+        self._max_batch = max_batch
+        self._wait_s = wait_s
+        self._pending: deque[_Queued] = deque()
+        self._arrived = asyncio.Event()
+        self._slots = asyncio.Semaphore(workers)
+        self._tasks: set[asyncio.Task] = set()
+        self._loop_task: asyncio.Task | None = None
+
+    async def submit(
+        self, prepared: PreparedObservation, connection: ServerConnection
+    ) -> tuple[np.ndarray, float, int]:
+        """The actions of ``prepared``, the model time of its batch (ms) and the batch's size;
+        `ClientGone` when ``connection`` closed before the batch ran."""
+        loop = asyncio.get_running_loop()
+        if self._loop_task is None:
+            self._loop_task = loop.create_task(self._run_forever())
+        queued = _Queued(prepared, connection, loop.time(), loop.create_future())
+        self._pending.append(queued)
+        self._arrived.set()
+        return await queued.future
+
+    async def _next_batch(self) -> list[_Queued]:
+        """The first pending request and those arriving within ``wait_s`` of it, ``max_batch`` at most."""
+        loop = asyncio.get_running_loop()
+        while not self._pending:
+            self._arrived.clear()
+            await self._arrived.wait()
+        deadline = self._pending[0].arrived + self._wait_s
+        while len(self._pending) < self._max_batch and (remaining := deadline - loop.time()) > 0:
+            self._arrived.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._arrived.wait(), remaining)
+        return [self._pending.popleft() for _ in range(min(self._max_batch, len(self._pending)))]
+
+    async def _run_forever(self) -> None:
+        while True:
+            await self._slots.acquire()
+            batch = await self._next_batch()
+            task = asyncio.get_running_loop().create_task(self._run(batch))
+            self._tasks.add(task)
+            task.add_done_callback(self._finished)
+
+    def _finished(self, task: asyncio.Task) -> None:
+        self._tasks.discard(task)
+        self._slots.release()
+
+    async def _run(self, batch: list[_Queued]) -> None:
+        """Answer ``batch``'s live requests with one model call (one call each if that fails)."""
+        live = []
+        for queued in batch:
+            if queued.future.done():  # its handler was cancelled (server shutdown)
+                continue
+            if queued.connection.state is not State.OPEN:
+                queued.future.set_exception(ClientGone())
+            else:
+                live.append(queued)
+        if not live:
+            return
+        loop = asyncio.get_running_loop()
+
+        def call(prepared: list[PreparedObservation]) -> asyncio.Future:
+            return loop.run_in_executor(self._executor, self._infer, prepared)
+
+        try:
+            actions, model_ms = await call([q.prepared for q in live])
+        except Exception as err:
+            if len(live) == 1:
+                _settle(live[0].future, exception=err)
+                return
+            log.warning("a batch of %d failed (%s: %s); answering its requests one by one", len(live),
+                        type(err).__name__, err)  # fmt: skip
+            for queued in live:
+                try:
+                    (action,), model_ms = await call([queued.prepared])
+                except Exception as one_err:
+                    _settle(queued.future, exception=one_err)
+                else:
+                    _settle(queued.future, result=(action, model_ms, 1))
+            return
+        for queued, action in zip(live, actions, strict=True):
+            _settle(queued.future, result=(action, model_ms, len(live)))
+
+    def stop(self) -> None:
+        if self._loop_task is not None:
+            self._loop_task.cancel()
+
+
+def _settle(future: asyncio.Future, result: Any = None, exception: BaseException | None = None) -> None:
+    """Set ``future``'s result or exception unless its awaiting handler is gone."""
+    if future.done():
+        return
+    if exception is not None:
+        future.set_exception(exception)
+    else:
+        future.set_result(result)
+
+
 class PolicyServer:
     """Serve ``predictor`` over websockets (`serve_forever`, or `start` / `stop` in a thread)."""
 
@@ -209,6 +361,11 @@ class PolicyServer:
         self._decoder = concurrent.futures.ThreadPoolExecutor(
             max_workers=DECODE_WORKERS, thread_name_prefix="handvla-decode"
         )
+        self._batcher = (
+            MicroBatcher(self._infer, self._executor, self.config.workers, self.config.max_batch,
+                         self.config.batch_wait_ms / 1000.0)
+            if self.config.max_batch > 1 else None
+        )  # fmt: skip
         self._server: Server | None = None
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -236,28 +393,34 @@ class PolicyServer:
         return None
 
     # -- websocket side -----------------------------------------------------------------------
-    @staticmethod
-    def _decode(message: bytes) -> dict[str, Any]:
-        """The observation of a frame, its keys and image size checked (in the decode pool)."""
+    def _decode(self, message: bytes) -> PreparedObservation:
+        """The checked model query of a frame (in the decode pool: keys, image size, then every input,
+        so that only good requests reach the model and its batches)."""
         observation = check_keys(unpackb(message))
         check_image(observation["image"])
-        return observation
-
-    def _infer(self, observation: dict[str, Any]) -> tuple[np.ndarray, float]:
         if self.config.openpi_chunks and observation.get("samples", 1) != 1:
             raise InputError("this server replies one chunk (--openpi-chunks): samples must be 1")
+        return self.predictor.prepare(observation)
+
+    def _infer(self, prepared: list[PreparedObservation]) -> tuple[list[np.ndarray], float]:
+        """The reply actions of each request (one model call for all) and that call's time (ms): the
+        model's share of a request's time, which the serve benchmark subtracts to get the server's."""
         start = time.monotonic()
-        actions = self.predictor.predict(observation)
+        actions = self.predictor.predict_prepared(prepared)
+        model_ms = (time.monotonic() - start) * 1000.0
         if self.config.openpi_chunks:
-            actions = actions[0]
-        return np.ascontiguousarray(actions, dtype=np.float32), (time.monotonic() - start) * 1000.0
+            actions = [a[0] for a in actions]
+        return [np.ascontiguousarray(a, dtype=np.float32) for a in actions], model_ms
 
     def _error(self, message: str) -> str:
         self.errors += 1
         return f"error: {message}"
 
-    async def _answer(self, message: bytes | str, prev_total_ms: float | None) -> bytes | str:
-        """The reply frame to one request: the packed actions, or an ``"error: ..."`` text."""
+    async def _answer(
+        self, ws: ServerConnection, message: bytes | str, prev_total_ms: float | None
+    ) -> bytes | str:
+        """The reply frame to one request: the packed actions, or an ``"error: ..."`` text;
+        `ClientGone` when ``ws`` closed while the request waited for its batch."""
         if isinstance(message, str):
             return self._error("send observations as binary msgpack frames, not text")
         size = len(message)
@@ -274,8 +437,14 @@ class PolicyServer:
         loop = asyncio.get_running_loop()
         self.inflight_bytes += charge
         try:
-            observation = await loop.run_in_executor(self._decoder, self._decode, message)
-            actions, infer_ms = await loop.run_in_executor(self._executor, self._infer, observation)
+            prepared = await loop.run_in_executor(self._decoder, self._decode, message)
+            if self._batcher is None:
+                (actions,), infer_ms = await loop.run_in_executor(self._executor, self._infer, [prepared])
+                batch_size = 1
+            else:
+                actions, infer_ms, batch_size = await self._batcher.submit(prepared, ws)
+        except ClientGone:
+            raise
         except (WireError, InputError) as err:
             return self._error(str(err))
         except ValueError as err:  # raised by the model on inputs it cannot take
@@ -285,7 +454,7 @@ class PolicyServer:
             return self._error(f"internal error: {type(err).__name__}: {err}")
         finally:
             self.inflight_bytes -= charge
-        server_timing = {"infer_ms": infer_ms}
+        server_timing = {"infer_ms": infer_ms, "batch_size": batch_size}
         if prev_total_ms is not None:
             server_timing["prev_total_ms"] = prev_total_ms
         reply = {"actions": actions, "policy_timing": {"infer_ms": infer_ms}, "server_timing": server_timing}
@@ -308,11 +477,11 @@ class PolicyServer:
             while (message := await self._next_message(ws)) is not None:
                 start = time.monotonic()
                 self.requests += 1
-                reply = await self._answer(message, prev_total_ms)
+                reply = await self._answer(ws, message, prev_total_ms)
                 await ws.send(reply)
                 if isinstance(reply, bytes):
                     prev_total_ms = (time.monotonic() - start) * 1000.0
-        except ConnectionClosed:
+        except (ConnectionClosed, ClientGone):
             pass
         finally:
             self.connections -= 1
@@ -356,6 +525,8 @@ class PolicyServer:
 
     def stop(self) -> None:
         if self._loop is not None and self._server is not None:
+            if self._batcher is not None:
+                self._loop.call_soon_threadsafe(self._batcher.stop)
             self._loop.call_soon_threadsafe(self._server.close)
         if self._thread is not None:
             self._thread.join(timeout=10)

@@ -223,13 +223,13 @@ def test_oversize_message_gets_an_error(server):
 def test_requests_over_the_memory_budget_are_refused(tiny_model_dir):
     predictor = Predictor.from_pretrained(tiny_model_dir, num_ddim_steps=2)
     release = threading.Event()
-    predict = predictor.predict
+    predict = predictor.predict_prepared
 
-    def held_predict(observation):
+    def held_predict(prepared):
         release.wait(30)
-        return predict(observation)
+        return predict(prepared)
 
-    predictor.predict = held_predict
+    predictor.predict_prepared = held_predict
     config = ServerConfig(port=0, max_message_bytes=1 << 20, max_inflight_bytes=2 << 20)
     big = _obs(image=np.zeros((500, 600, 3), np.uint8))  # 0.9 MB: charged 1.8 of the 2 MiB
     with PolicyServer(predictor, config) as srv, concurrent.futures.ThreadPoolExecutor(1) as pool:
@@ -271,3 +271,101 @@ def test_idle_clients_are_disconnected_and_free_their_slot(tiny_model_dir):
             time.sleep(0.05)
         with _open(srv) as fresh:
             assert fresh.infer(_obs())["actions"].shape == (1, 16, 102)  # busy clients are not idle
+
+
+def _wait_until(condition, what):
+    for _ in range(600):
+        if condition():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _held_batches(predictor):
+    """Make ``predictor``'s first batch wait for the returned event; record every batch's size."""
+    release, sizes = threading.Event(), []
+    predict = predictor.predict_prepared
+
+    def held(prepared):
+        sizes.append(len(prepared))
+        if len(sizes) == 1:
+            release.wait(60)
+        return predict(prepared)
+
+    predictor.predict_prepared = held
+    return release, sizes
+
+
+def _batch_obs(i):
+    rng = np.random.default_rng(i)
+    return _obs(
+        image=rng.integers(0, 255, (96 + 8 * i, 128, 3), dtype=np.uint8),
+        state=(rng.normal(size=122) * 0.1).astype(np.float32),
+        samples=1 + i % 3,
+        seed=50 + i,
+    )
+
+
+def test_micro_batches_give_each_client_its_own_reply(tiny_model_dir):
+    predictor = Predictor.from_pretrained(tiny_model_dir, num_ddim_steps=2)
+    expected = [predictor.predict(_batch_obs(i)) for i in range(6)]  # one at a time, unbatched
+    release, sizes = _held_batches(predictor)
+    config = ServerConfig(port=0, max_batch=4, batch_wait_ms=20)
+    with PolicyServer(predictor, config) as srv, concurrent.futures.ThreadPoolExecutor(6) as pool:
+        clients = [PolicyClient("127.0.0.1", srv.port) for _ in range(6)]
+        assert clients[0].get_server_metadata()["limits"]["max_batch"] == 4
+        first = pool.submit(clients[0].infer, _batch_obs(0))
+        _wait_until(lambda: sizes == [1], "the first batch")
+        rest = [pool.submit(c.infer, _batch_obs(i)) for i, c in enumerate(clients[1:], 1)]
+        _wait_until(lambda: len(srv._batcher._pending) == 5, "five queued requests")
+        release.set()
+        replies = [first.result(60)] + [r.result(60) for r in rest]
+        for i, (reply, want) in enumerate(zip(replies, expected, strict=True)):
+            np.testing.assert_array_equal(reply["actions"], want)  # bit-identical, own seed and samples
+            assert reply["actions"].shape == (1 + i % 3, 16, 102)
+        # the five queued behind the held batch went as one full batch of four, then one alone
+        assert sizes == [1, 4, 1]
+        assert sorted(r["server_timing"]["batch_size"] for r in replies) == [1, 1, 4, 4, 4, 4]
+        again = [pool.submit(c.infer, _batch_obs(i)) for i, c in enumerate(clients)]  # replies in order
+        for reply, want in zip(again, expected, strict=True):
+            np.testing.assert_array_equal(reply.result(60)["actions"], want)
+        for c in clients:
+            c.close()
+
+
+def test_a_client_gone_mid_batch_does_not_stall_the_others(tiny_model_dir):
+    predictor = Predictor.from_pretrained(tiny_model_dir, num_ddim_steps=2)
+    expected = {i: predictor.predict(_batch_obs(i)) for i in (2, 3)}
+    release, sizes = _held_batches(predictor)
+    config = ServerConfig(port=0, max_batch=4, batch_wait_ms=20)
+    with (
+        PolicyServer(predictor, config) as srv,
+        concurrent.futures.ThreadPoolExecutor(2) as pool,
+        contextlib.ExitStack() as stack,
+    ):
+        # two clients that go away: one during its batch, one while its request is queued
+        running, queued = (stack.enter_context(connect(f"ws://127.0.0.1:{srv.port}")) for _ in range(2))
+        for ws in (running, queued):
+            ws.recv(timeout=30)  # the metadata frame
+        running.send(packb(_batch_obs(0)))
+        _wait_until(lambda: sizes == [1], "the first batch")
+        queued.send(packb(_batch_obs(1)))
+        stayers = [_open(srv) for _ in range(2)]
+        replies = [pool.submit(c.infer, _batch_obs(i)) for i, c in enumerate(stayers, 2)]
+        _wait_until(lambda: len(srv._batcher._pending) == 3, "three queued requests")
+        running.close()
+        queued.close()
+        _wait_until(
+            lambda: sum(q.connection.state.name == "OPEN" for q in srv._batcher._pending) == 2,
+            "the server to see the queued client gone",
+        )
+        release.set()
+        for reply, i in zip(replies, (2, 3), strict=True):
+            np.testing.assert_array_equal(reply.result(60)["actions"], expected[i])
+        assert sizes == [1, 2]  # the gone client's queued request was dropped, not computed
+        _wait_until(lambda: srv.connections == 2, "the gone clients' handlers to end")
+        assert srv.inflight_bytes == 0
+        with _open(srv) as fresh:
+            np.testing.assert_array_equal(fresh.infer(_batch_obs(2))["actions"], expected[2])
+        for c in stayers:
+            c.close()
