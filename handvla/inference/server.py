@@ -45,7 +45,8 @@ and a bad request is answered without waiting for another client's inference.
 
 Micro-batching (``max_batch`` > 1, ``handvla serve --max-batch N --batch-wait-ms T``): checked requests
 of all clients join one queue; whenever an inference thread is free, the queue's first request and
-those that arrive within ``batch_wait_ms`` of it (at most ``max_batch``) go through one
+those that arrive within ``batch_wait_ms`` of it (at most ``max_batch``; no wait once every connected
+client's request is in) go through one
 `Predictor.predict_prepared` call, whose results are bit-identical to predicting each alone (each
 request's own seed and sample count). Each reply goes to its own client, which sends its next request
 only after it (so replies stay in order). Requests of clients that disconnected while queued are
@@ -59,6 +60,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import functools
 import hmac
 import http
 import logging
@@ -238,6 +240,9 @@ class MicroBatcher:
     ``infer`` is `PolicyServer._infer` (run in ``executor``: the model call of a batch and its time);
     at most ``workers`` batches run at once, and a batch is formed only when one of them is free, so
     requests that queued behind a running batch go together into the next one without waiting again.
+    ``connected`` gives the number of connected clients: each has at most one request in the server
+    (a handler answers its frames one by one), so once every client's request is queued or running
+    no other can arrive and the batch starts without waiting (a lone client never waits).
     """
 
     def __init__(
@@ -247,8 +252,11 @@ class MicroBatcher:
         workers: int,
         max_batch: int,
         wait_s: float,
+        connected: Any,
     ):
         self._infer = infer
+        self._connected = connected
+        self._running = 0  # requests in the batches being answered
         self._executor = executor
         self._max_batch = max_batch
         self._wait_s = wait_s
@@ -278,11 +286,18 @@ class MicroBatcher:
             self._arrived.clear()
             await self._arrived.wait()
         deadline = self._pending[0].arrived + self._wait_s
-        while len(self._pending) < self._max_batch and (remaining := deadline - loop.time()) > 0:
+        while not self._complete() and (remaining := deadline - loop.time()) > 0:
             self._arrived.clear()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._arrived.wait(), remaining)
-        return [self._pending.popleft() for _ in range(min(self._max_batch, len(self._pending)))]
+        batch = [self._pending.popleft() for _ in range(min(self._max_batch, len(self._pending)))]
+        self._running += len(batch)
+        return batch
+
+    def _complete(self) -> bool:
+        """Whether waiting cannot grow the next batch: it is full, or every client's request is in."""
+        pending = len(self._pending)
+        return pending >= self._max_batch or pending + self._running >= self._connected()
 
     async def _run_forever(self) -> None:
         while True:
@@ -290,10 +305,11 @@ class MicroBatcher:
             batch = await self._next_batch()
             task = asyncio.get_running_loop().create_task(self._run(batch))
             self._tasks.add(task)
-            task.add_done_callback(self._finished)
+            task.add_done_callback(functools.partial(self._finished, size=len(batch)))
 
-    def _finished(self, task: asyncio.Task) -> None:
+    def _finished(self, task: asyncio.Task, *, size: int) -> None:
         self._tasks.discard(task)
+        self._running -= size
         self._slots.release()
 
     async def _run(self, batch: list[_Queued]) -> None:
@@ -363,7 +379,7 @@ class PolicyServer:
         )
         self._batcher = (
             MicroBatcher(self._infer, self._executor, self.config.workers, self.config.max_batch,
-                         self.config.batch_wait_ms / 1000.0)
+                         self.config.batch_wait_ms / 1000.0, lambda: self.connections)
             if self.config.max_batch > 1 else None
         )  # fmt: skip
         self._server: Server | None = None

@@ -369,3 +369,16 @@ def test_a_client_gone_mid_batch_does_not_stall_the_others(tiny_model_dir):
             np.testing.assert_array_equal(fresh.infer(_batch_obs(2))["actions"], expected[2])
         for c in stayers:
             c.close()
+
+
+def test_a_batch_starts_once_every_connected_client_has_sent(tiny_model_dir):
+    predictor = Predictor.from_pretrained(tiny_model_dir, num_ddim_steps=2)
+    # a wait no test would survive: the batches below can only be answered by not waiting
+    config = ServerConfig(port=0, max_batch=4, batch_wait_ms=3_600_000)
+    with PolicyServer(predictor, config) as srv, concurrent.futures.ThreadPoolExecutor(2) as pool:
+        with _open(srv) as lone:
+            assert lone.infer(_batch_obs(0))["server_timing"]["batch_size"] == 1
+        _wait_until(lambda: srv.connections == 0, "the lone client's handler to end")
+        with _open(srv) as a, _open(srv) as b:
+            replies = [pool.submit(c.infer, _batch_obs(i)) for i, c in enumerate((a, b))]
+            assert [r.result(60)["server_timing"]["batch_size"] for r in replies] == [2, 2]
