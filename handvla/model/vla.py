@@ -6,7 +6,8 @@ one differ only by the backbone key remapping of `handvla.model.key_layout`.
 
 ``predict_action`` mirrors the official low-level call: one image, one instruction, normalised and
 padded state / masks, FoV in radians; one VLM pass; ``sample_times`` chunks drawn with DDIM + CFG;
-returns normalised chunks ``[k, 16, 192]``.
+returns normalised chunks ``[k, 16, 192]``. ``predict_action_batch`` does it for several observations
+(`handvla.model.action_query.ActionQuery`), each result bit-identical to its own ``predict_action``.
 
 Precision: the backbone (vision tower, projector, Gemma-2 with its embedding table) runs in the
 model's dtype (`VLA.set_precision`, ``from_pretrained(dtype=...)``); the FoV MLP, the cognition token
