@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Literal
@@ -60,23 +61,45 @@ class InferenceLinear:
         return F.gelu(out, approximate="tanh") if gelu_tanh else out
 
 
+class _SingleThread:
+    """The process-wide state of `single_thread`: how many blocks are open and the count to restore.
+
+    ``torch.set_num_threads`` is process-wide, so two threads sampling at once (a server with several
+    inference workers) would otherwise save each other's 1 and leave torch on one thread for good: the
+    first block to open saves the count, the last to close restores it, under a lock."""
+
+    lock = threading.Lock()
+    depth = 0
+    saved = 1
+
+
 @contextlib.contextmanager
 def single_thread(device: torch.device) -> Iterator[None]:
     """Run the enclosed CPU ops on one intra-op thread, then restore the thread count.
 
     The sampler's norms, attention and residual updates touch 36–144 rows of 768: less work than one
     wake-up of an idle OpenMP worker, which each parallel region pays (and far more when other processes
-    hold the cores), while its GEMMs still gain from every thread. No-op off the CPU or at one thread.
+    hold the cores), while its GEMMs still gain from every thread. No-op off the CPU. Safe to nest and to
+    enter from several threads (`_SingleThread`); while one thread is inside, torch runs every thread's
+    ops on one thread (a speed effect only).
     """
-    threads = torch.get_num_threads()
-    if device.type != "cpu" or threads == 1:
+    if device.type != "cpu":
         yield
         return
-    torch.set_num_threads(1)
+    state = _SingleThread
+    with state.lock:
+        if state.depth == 0:
+            state.saved = torch.get_num_threads()
+            if state.saved > 1:
+                torch.set_num_threads(1)
+        state.depth += 1
     try:
         yield
     finally:
-        torch.set_num_threads(threads)
+        with state.lock:
+            state.depth -= 1
+            if state.depth == 0 and state.saved > 1:
+                torch.set_num_threads(state.saved)
 
 
 def onednn_linear_available(weight: Tensor) -> bool:
