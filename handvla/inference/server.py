@@ -10,7 +10,12 @@ from the client is an observation dict and gets one reply::
      "fov": float32 (2,) radians, optional "action_mask": bool (2,) or (16, 2), "samples": int,
      "seed": int}
     -> {"actions": float32 (K, 16, D) un-normalised (D = 102 human, 36 XHand),
-        "policy_timing": {"infer_ms": ...}, "server_timing": {"infer_ms": ..., "prev_total_ms": ...}}
+        "policy_timing": {"infer_ms": ...},
+        "server_timing": {"infer_ms": ..., "batch_size": ..., "prev_total_ms": ...}}
+
+``infer_ms`` is the model call's time (the whole batch's with micro-batching, below), ``batch_size``
+the requests that call answered, ``prev_total_ms`` the server's time for the client's previous request
+from its frame's arrival to its reply being sent.
 
 With ``openpi_chunks`` (``handvla serve --openpi-chunks``) the reply is one chunk ``(16, D)``, the
 layout openpi policies return and openpi's ``ActionChunkBroker`` slices step by step (it takes the
