@@ -382,3 +382,36 @@ def test_a_batch_starts_once_every_connected_client_has_sent(tiny_model_dir):
         with _open(srv) as a, _open(srv) as b:
             replies = [pool.submit(c.infer, _batch_obs(i)) for i, c in enumerate((a, b))]
             assert [r.result(60)["server_timing"]["batch_size"] for r in replies] == [2, 2]
+
+
+def test_a_failing_batch_is_answered_one_request_at_a_time(tiny_model_dir):
+    predictor = Predictor.from_pretrained(tiny_model_dir, num_ddim_steps=2)
+    expected = {i: predictor.predict(_batch_obs(i)) for i in (1, 2)}
+    release, sizes = _held_batches(predictor)
+    held = predictor.predict_prepared
+
+    def poisoned(prepared):  # a request the model refuses, whichever batch it is in
+        if any(p.query.seed == 666 for p in prepared):
+            raise ValueError("poisoned request")
+        return held(prepared)
+
+    predictor.predict_prepared = poisoned
+    with (
+        PolicyServer(predictor, ServerConfig(port=0, max_batch=4, batch_wait_ms=20)) as srv,
+        concurrent.futures.ThreadPoolExecutor(4) as pool,
+    ):
+        clients = [_open(srv) for _ in range(4)]
+        first = pool.submit(clients[0].infer, _batch_obs(0))
+        _wait_until(lambda: sizes == [1], "the first batch")
+        good = [pool.submit(clients[i].infer, _batch_obs(i)) for i in (1, 2)]
+        bad = pool.submit(clients[3].send_raw, packb(_obs(seed=666)))
+        _wait_until(lambda: len(srv._batcher._pending) == 3, "three queued requests")
+        release.set()
+        assert first.result(60)["actions"].shape == (1, 16, 102)
+        for reply, i in zip(good, (1, 2), strict=True):
+            result = reply.result(60)
+            np.testing.assert_array_equal(result["actions"], expected[i])
+            assert result["server_timing"]["batch_size"] == 1
+        assert bad.result(60) == "error: ValueError: poisoned request"
+        for c in clients:
+            c.close()
