@@ -146,3 +146,56 @@ def human_labels(
         state[base + HAND_DIM : base + HAND_DIM + BETA_DIM] = hand["beta"]
         state_mask[i] = window.kept[0]
     return HumanLabels(actions=actions, action_mask=action_mask, state=state, state_mask=state_mask)
+
+
+def first_step_labels(
+    frames: np.ndarray,
+    extrinsics: np.ndarray,
+    hands: dict[str, dict[str, np.ndarray]],
+    ranges: dict[str, tuple[np.ndarray, np.ndarray]],
+) -> HumanLabels:
+    """`human_labels` with ``chunk=1`` for many observation frames at once (the statistics' labels):
+    ``actions`` ``(n, 102)``, ``action_mask`` ``(n, 2)``, ``state`` ``(n, 122)``, ``state_mask`` ``(n, 2)``
+    for ``frames`` ``(n,)``; ``ranges[side]`` holds the inclusive ``(lo, hi)`` per frame, ``(n,)`` each.
+    The same window rule and arithmetic as the per-frame path, with one rotation conversion per
+    quantity for all frames instead of six per frame."""
+    f = np.asarray(frames, dtype=np.int64)
+    n = len(f)
+    R_w2c, t_w2c = extrinsics[f, :3, :3], extrinsics[f, :3, 3]
+    eye = np.eye(3)
+    actions = np.zeros((n, 2 * HAND_DIM))
+    action_mask = np.zeros((n, 2), dtype=bool)
+    state = np.zeros((n, 2 * (HAND_DIM + BETA_DIM)))
+    state_mask = np.zeros((n, 2), dtype=bool)
+    for i, side in enumerate(SIDES):
+        hand = hands[side]
+        lo, hi = (np.asarray(x, dtype=np.int64) for x in ranges[side])
+        out_of_range = (f < lo) | (f > hi)
+        a = np.minimum(np.maximum(f, lo), hi)  # np.clip's rule, also when lo > hi
+        nxt = a + 1
+        b = np.minimum(np.maximum(nxt, lo), hi)
+        kept = np.asarray(hand["kept_frames"], dtype=bool)
+        k0 = kept[a] & ~out_of_range
+        k1 = kept[b] & ~(out_of_range & (nxt > hi))
+        orient = np.asarray(hand["global_orient_worldspace"], dtype=np.float64)
+        pose = np.asarray(hand["hand_pose"], dtype=np.float64)
+        transl = np.asarray(hand["transl_worldspace"], dtype=np.float64)
+        o0 = np.where(k0[:, None, None], orient[a], eye)
+        o1 = np.where(k1[:, None, None], orient[b], eye)
+        p0 = np.where(k0[:, None, None, None], pose[a], eye)
+        p1 = np.where(k1[:, None, None, None], pose[b], eye)
+        t0 = np.einsum("nij,nj->ni", R_w2c, transl[a]) + t_w2c
+        t1 = np.einsum("nij,nj->ni", R_w2c, transl[b]) + t_w2c
+        rot0, rot1 = R_w2c @ o0, R_w2c @ o1
+        fingers = matrix_to_euler_xyz(np.concatenate([p0, p1])).reshape(2, n, NUM_FINGER_JOINTS * 3)
+        wrist = matrix_to_euler_xyz(np.concatenate([rot1 @ np.swapaxes(rot0, -1, -2), rot0]))
+        valid = k0 & k1
+        acts = np.concatenate([t1 - t0, wrist[:n], fingers[1]], axis=1)
+        acts[~valid] = 0.0
+        actions[:, i * HAND_DIM : (i + 1) * HAND_DIM] = acts
+        action_mask[:, i] = valid
+        base = i * (HAND_DIM + BETA_DIM)
+        state[:, base : base + HAND_DIM] = np.concatenate([t0, wrist[n:], fingers[0]], axis=1)
+        state[:, base + HAND_DIM : base + HAND_DIM + BETA_DIM] = hand["beta"]
+        state_mask[:, i] = k0
+    return HumanLabels(actions=actions, action_mask=action_mask, state=state, state_mask=state_mask)

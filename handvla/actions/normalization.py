@@ -243,6 +243,26 @@ class StatisticsAccumulator:
     def count(self, key: Literal["state", "action"], side: str) -> int:
         return int(self._sums[(key, side)][0])
 
+    def merge(self, other: StatisticsAccumulator) -> None:
+        """Add the sums of ``other`` (same dimensions): accumulators of disjoint parts of a dataset
+        merge into the accumulator of the whole, so partial results can be computed anywhere."""
+        if other._dims != self._dims:
+            raise StatisticsError(f"cannot merge statistics sums of dims {other._dims} into {self._dims}")
+        for key, entry in self._sums.items():
+            n, s, s2 = other._sums[key]
+            entry[0] += n
+            entry[1] += s
+            entry[2] += s2
+
+    def mirrored(self, signs: dict[str, np.ndarray]) -> StatisticsAccumulator:
+        """The sums of every row mirrored: left and right exchanged and each ``key``'s rows multiplied
+        by ``signs[key]`` ``(dim,)`` of ±1 (so sums change sign where the row does, squares do not)."""
+        out = StatisticsAccumulator(self._dims["state"], self._dims["action"])
+        for (key, side), (n, s, s2) in self._sums.items():
+            other = SIDES[1 - SIDES.index(side)]
+            out._sums[(key, other)] = [n, s * signs[key], s2.copy()]
+        return out
+
     def finish(self, dataset_name: str, num_traj: int | None = None) -> Statistics:
         """Population mean and std per hand; `StatisticsError` if a hand has no rows at all."""
         out = {}

@@ -18,22 +18,23 @@ def stats_compute(
         Path, typer.Argument(help="A dataset directory, an official root, or episode files' dir.")
     ],
     out: Annotated[Path, typer.Option(help="Where to write the statistics JSON (official layout).")],
-    seed: Annotated[int, typer.Option(help="Seed of the random caption choices.")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of the random caption choices and the subsample.")] = 0,
+    workers: Annotated[int, typer.Option(help="Worker processes (1: in this process).")] = 1,
+    subsample: Annotated[
+        float, typer.Option(help="Fraction of the episodes of each dataset, a seeded subset (1: all).")
+    ] = 1.0,
 ) -> None:
-    """Per-hand mean / std of actions and states over every sample (flips in expectation)."""
+    """Per-hand mean / std of actions and states over every sample (flips in expectation), streamed
+    episode by episode over ``--workers`` processes."""
     from handvla.actions.normalization import combine_statistics
     from handvla.data.sources import open_sources
-    from handvla.data.statistics import human_statistics
+    from handvla.data.statistics import source_statistics
 
     with clean_errors():
         sources = open_sources(dataset)
-        per_source = []
-        for source in sources:
-            pairs = source.index.index_frame_pair
-            ids = source.index.index_to_episode_id
-            groups = [(str(ids[e]), pairs[pairs[:, 0] == e, 1]) for e in sorted(set(pairs[:, 0].tolist()))]
-            episodes = ((source.episode(eid), frames) for eid, frames in groups)
-            per_source.append(human_statistics(episodes, source.name, seed=seed, total=len(groups)))
+        per_source = [
+            source_statistics(source, fraction=subsample, seed=seed, workers=workers) for source in sources
+        ]
         if len(per_source) == 1:
             stats = per_source[0]
         else:

@@ -13,8 +13,10 @@ Every item is a dict (official spec §3.4 step 11, §4.1)::
 
 Raw vectors are Gaussian-normalised first and padded after, so masked entries are exactly 0 in
 normalised space. Random choices (captions, augmentation) come from a generator seeded by
-``(seed, epoch, index)``, so an item is reproducible and a resumed run sees the same data. Video
-readers are opened lazily inside each worker process. Use DataLoader workers with
+``(seed, epoch, index)`` (``dataset[index]``), or by ``(seed, draw)`` (`HumanFrameDataset.draw`), where
+the sampler numbers every draw of the run: an index drawn several times in one epoch (an oversampled
+dataset) gets fresh augmentation each time, and an item stays reproducible, so a resumed run sees the
+same data. Video readers are opened lazily inside each worker process. Use DataLoader workers with
 ``multiprocessing_context="spawn"``: FFmpeg's state does not survive a fork once the parent process
 has decoded a video (the workers then hang).
 """
@@ -37,6 +39,8 @@ from handvla.data.augment import AugmentConfig, training_sample
 from handvla.data.robot_sample import read_tele_episode, robot_sample
 from handvla.data.sources import EpisodeSource
 from handvla.video.reader import VideoReader
+
+DRAW_STREAM = 1  # seed word that keeps per-draw generators apart from the per-epoch ones
 
 
 class _Readers:
@@ -108,12 +112,19 @@ class HumanFrameDataset(Dataset):
         self.epoch = int(epoch)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
+        return self._item(index, np.random.default_rng([self.seed, self.epoch, int(index)]))
+
+    def draw(self, index: int, draw: int) -> dict[str, Any]:
+        """Item ``index`` as the run's ``draw``-th draw (a number the sampler owns, unique per draw):
+        its random choices are seeded by ``(seed, draw)``, not by the index."""
+        return self._item(index, np.random.default_rng([self.seed, DRAW_STREAM, int(draw)]))
+
+    def _item(self, index: int, rng: np.random.Generator) -> dict[str, Any]:
         episode_id, episode, frame = self.source.sample(int(index))
         image = None
         if self.load_images:
             path, inner = self.source.video_frame(episode_id, episode, frame)
             image = self._readers.frame(path, inner)
-        rng = np.random.default_rng([self.seed, self.epoch, int(index)])
         sample = training_sample(episode, frame, rng, self.augment, image)
         actions, action_masks = pad_actions(
             self.statistics.normalize_action(sample.action_list), sample.action_mask

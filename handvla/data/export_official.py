@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from handvla.data.statistics import human_statistics
+from handvla.data.sources import EpisodeSource
+from handvla.data.statistics import source_statistics
 from handvla.episodes.dataset_dir import EPISODES_DIR, FRAME_INDEX_FILE, DatasetDir, parse_episode_id
 from handvla.episodes.frame_index import FrameIndex, build_frame_index, write_frame_index
-from handvla.episodes.npy_io import read_episode
 
 PREFIX_BY_PATTERN = {
     "{video_name}.mp4": "Ego4D",
@@ -67,14 +67,7 @@ def export_official(dataset_dir: str | Path, root: str | Path) -> Path:
         _link(source, root / "Video" / f"{prefix}_root" / source.name)
     ids = np.array([renamed[str(i)] for i in index.index_to_episode_id])
     write_frame_index(annotation / FRAME_INDEX_FILE, FrameIndex(index.index_frame_pair, ids))
-    pairs = index.index_frame_pair
-    groups = [
-        (
-            read_episode(dataset.episodes_dir / f"{index.index_to_episode_id[e]}.npy"),
-            pairs[pairs[:, 0] == e, 1],
-        )
-        for e in np.unique(pairs[:, 0])
-    ]
-    stats = human_statistics(groups, f"{dataset.name}_angle", total=len(groups))
+    files = {str(i): dataset.episodes_dir / f"{i}.npy" for i in index.index_to_episode_id}
+    stats = source_statistics(EpisodeSource(f"{dataset.name}_angle", dataset.root, files, index, []))
     stats.save(root / "Annotation" / "statistics" / f"{dataset.name}_angle_statistics.json")
     return annotation

@@ -45,6 +45,37 @@ class HumanSample:
         }
 
 
+def episode_hands(episode: Episode) -> dict[str, dict[str, np.ndarray]]:
+    """Both hands' world-space tracks of ``episode`` as `handvla.actions.human` takes them."""
+    return {
+        side: {
+            "transl_worldspace": episode.hand(side).transl_worldspace,
+            "global_orient_worldspace": episode.hand(side).global_orient_worldspace,
+            "hand_pose": episode.hand(side).hand_pose,
+            "kept_frames": episode.hand(side).kept_frames,
+            "beta": episode.hand(side).beta,
+        }
+        for side in SIDES
+    }
+
+
+def sample_captions(
+    episode: Episode, frame: int, rng: np.random.Generator
+) -> tuple[str, dict[str, tuple[int, int]]]:
+    """The instruction of observation ``frame`` and each hand's inclusive window range ``(lo, hi)``:
+    the main hand's is the episode, the other hand's that of its caption at ``frame`` (the whole
+    episode when it has none). Draws the rephrasing and the other hand's caption from ``rng``."""
+    T = episode.num_frames
+    main = episode.anno_type
+    sub = "left" if main == "right" else "right"
+    captions = {main: main_hand_caption(episode.text[main], episode.text_rephrase[main], rng)}
+    captions[sub], sub_range = sub_hand_caption(
+        episode.text.get(sub, []), episode.text_rephrase.get(sub, []), frame, rng
+    )
+    ranges = {main: (0, T - 1), sub: (0, T - 1) if sub_range is None else (sub_range[0], sub_range[1] - 1)}
+    return make_instruction(captions["left"], captions["right"]), ranges
+
+
 def human_sample(
     episode: Episode,
     frame: int,
@@ -63,29 +94,14 @@ def human_sample(
     T = episode.num_frames
     if not 0 <= frame < T:
         raise ValueError(f"frame {frame} is outside the episode (0..{T - 1})")
-    main = episode.anno_type
-    sub = "left" if main == "right" else "right"
-    captions = {main: main_hand_caption(episode.text[main], episode.text_rephrase[main], rng)}
-    captions[sub], sub_range = sub_hand_caption(
-        episode.text.get(sub, []), episode.text_rephrase.get(sub, []), frame, rng
-    )
-    ranges = {main: (0, T - 1), sub: (0, T - 1) if sub_range is None else (sub_range[0], sub_range[1] - 1)}
-    hands = {
-        side: {
-            "transl_worldspace": episode.hand(side).transl_worldspace,
-            "global_orient_worldspace": episode.hand(side).global_orient_worldspace,
-            "hand_pose": episode.hand(side).hand_pose,
-            "kept_frames": episode.hand(side).kept_frames,
-            "beta": episode.hand(side).beta,
-        }
-        for side in SIDES
-    }
+    instruction, ranges = sample_captions(episode, frame, rng)
+    hands = episode_hands(episode)
     labels = human_labels(frame, episode.extrinsics, hands, ranges, chunk)
     if image is not None:
         image_size = image.shape[:2]
     K = episode.intrinsics if image_size is None else resize_intrinsics(episode.intrinsics, image_size)
     return HumanSample(
-        instruction=make_instruction(captions["left"], captions["right"]),
+        instruction=instruction,
         action_list=labels.actions,
         action_mask=labels.action_mask,
         current_state=labels.state,

@@ -86,6 +86,17 @@ def transform_sample_labels(sample: HumanSample, R_final: np.ndarray, flipped: b
     )
 
 
+def flip_signs(hand_dim: int) -> np.ndarray:
+    """``(hand_dim,)`` of ±1: the mirror is linear on one hand's stored vector. ``M = diag(−1, 1, 1)``
+    negates the translation's x, and ``M R M`` of ``R = Rx(a) Ry(b) Rz(c)`` is ``Rx(a) Ry(−b) Rz(−c)``,
+    so its ``'xyz'`` Euler angles are ``(a, −b, −c)``; fingers and β are unchanged. `flip_sample` of a
+    hand block equals this sign vector times the other hand's block (up to rounding)."""
+    signs = np.ones(hand_dim)
+    signs[TRANSL.start] = -1.0
+    signs[ROT.start + 1 : ROT.stop] = -1.0
+    return signs
+
+
 def flip_sample(sample: HumanSample) -> HumanSample:
     """The horizontally mirrored sample: labels, instruction, image and principal point."""
     flipped = transform_sample_labels(sample, MIRROR_X, flipped=True)

@@ -137,6 +137,29 @@ def _largest(ok, limit: float, iterations: int = 20) -> float:
     return lo
 
 
+def _resolve_range(need_lo: float, need_hi: float, valid_lo: float, valid_hi: float) -> tuple[float, float]:
+    """``[need_lo, need_hi]`` within ``[valid_lo, valid_hi]``; when they are disjoint, the valid bound
+    nearest to the needed range, twice (the official rule; a needed range that is itself reversed, a
+    box wider than the view, stays reversed and is sampled between its ends)."""
+    if need_hi < valid_lo:
+        return valid_lo, valid_lo
+    if need_lo > valid_hi:
+        return valid_hi, valid_hi
+    return max(need_lo, valid_lo), min(need_hi, valid_hi)
+
+
+def sample_centre(
+    fov_src: float, fov_tgt: float, focal: float, centre: float, box: np.ndarray, rng: np.random.Generator
+) -> float:
+    """One normalised coordinate of the new optical axis, sampled uniformly in image coordinates (as
+    the official): the axis may turn by ``±(fov_src − fov_tgt) / 2`` from the source's, and the view,
+    ``2 tan(fov_tgt / 2) × focal`` wide in source coordinates, should contain ``box`` ``(lo, hi)``."""
+    valid = centre + focal * np.tan(np.array([-0.5, 0.5]) * (fov_src - fov_tgt))
+    half = np.tan(fov_tgt / 2.0) * focal
+    lo, hi = _resolve_range(box[1] - half, box[0] + half, float(valid[0]), float(valid[1]))
+    return float(rng.uniform(lo, hi))
+
+
 def sample_virtual_camera(
     K_src: np.ndarray,
     image_size: tuple[int, int],
@@ -166,21 +189,12 @@ def sample_virtual_camera(
     fov_x = float(rng.uniform(min(lower, upper), upper))
     fov_y = 2.0 * np.arctan(np.tan(fov_x / 2.0) / aspect)
 
-    def centre_angle(src: np.ndarray, box_ang: np.ndarray, fov: float) -> float:
-        lo, hi = src[0] + fov / 2, src[1] - fov / 2  # keeps the view inside the source
-        t_lo, t_hi = box_ang[1] - fov / 2, box_ang[0] + fov / 2  # keeps the box inside the view
-        if lo > hi:
-            return float((src[0] + src[1]) / 2)
-        if t_lo > t_hi:  # the box does not fit: centre on it
-            return float(np.clip((box_ang[0] + box_ang[1]) / 2, lo, hi))
-        a, b = max(lo, t_lo), min(hi, t_hi)
-        if a > b:  # incompatible: the bound nearest to the trajectory
-            return float(hi if t_lo > hi else lo)
-        return float(rng.uniform(a, b))
-
-    theta = centre_angle(src_h, box_h, fov_x)
-    psi = centre_angle(src_v, box_v, fov_y)
-    centre = np.array([cx + fx * np.tan(theta), cy + fy * np.tan(psi)])
+    centre = np.array(
+        [
+            sample_centre(fov_sx, fov_x, fx, cx, box[[0, 2]], rng),
+            sample_centre(fov_sy, fov_y, fy, cy, box[[1, 3]], rng),
+        ]
+    )
     R_trans = _rotation_to_axis(np.linalg.inv(K_s) @ np.array([centre[0], centre[1], 1.0]))
 
     def fits(s: float) -> bool:

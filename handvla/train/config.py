@@ -57,7 +57,10 @@ class DataSection:
 
     ``mixture``: a named weight table (e.g. ``magic_mix``) for sources given without ``:WEIGHT``.
     ``statistics``: ``"compute"`` (over the training split), ``"init"`` (the initial model's) or a
-    statistics JSON file. ``val_fraction`` of each dataset's episodes (rounded down) go to validation.
+    statistics JSON file. ``statistics_subsample`` < 1 computes them on a seeded ``ceil(f × E)``-episode
+    subset of each human dataset (robot data is always taken whole); ``statistics_workers`` processes
+    per rank compute them (``None``: the CPUs of this process divided by the ranks of the node).
+    ``val_fraction`` of each dataset's episodes (rounded down) go to validation.
     ``data_fraction`` < 1 trains on a nested seeded subset of the remaining episodes (data scaling).
     ``embodiment``: the robot hand of teleoperation data (directories of ``*.h5``).
     """
@@ -67,6 +70,8 @@ class DataSection:
     color_prob: float = 0.8
     mixture: str | None = None
     statistics: str = "compute"
+    statistics_subsample: float = 1.0
+    statistics_workers: int | None = None
     val_fraction: float = 0.0
     data_fraction: float = 1.0
     split_seed: int = 0

@@ -11,7 +11,8 @@ micro batch) cuts every epoch into micro-batches; optimiser step ``s`` consumes 
 ``s·W·A + r·A + m``. The samples of a step therefore do not depend on how the global batch is split
 over devices, and with per-micro-batch noise seeds (`micro_batch_seed`) a DDP run reproduces a
 single-process run of the same global batch. (The per-epoch sample set is the official sampler's;
-only the assignment of samples to ranks differs.)
+only the assignment of samples to ranks differs.) Every item carries its draw number, the seed of its
+augmentation (`DrawMixture`).
 """
 
 from __future__ import annotations
@@ -30,9 +31,8 @@ from handvla.actions.normalization import Statistics, combine_statistics
 from handvla.data.augment import AugmentConfig
 from handvla.data.datasets import HumanFrameDataset, RobotFrameDataset
 from handvla.data.mixture import WeightedMixtureSampler, mixture_weights
-from handvla.data.robot_sample import read_tele_episode
 from handvla.data.sources import EpisodeSource, SourceError, open_sources
-from handvla.data.statistics import human_statistics, robot_statistics
+from handvla.data.statistics import Gather, accumulate, finish_robot, robot_tasks, source_statistics
 from handvla.json_io import JSONFileError, read_json
 from handvla.train.config import DataSection
 
@@ -208,24 +208,34 @@ def _robot_train_files(src: TrainSource, val: set[str]) -> list[Path]:
     return [p for stem, p in sorted(src.robot_files.items()) if stem not in val]
 
 
-def compute_statistics(sources: Sequence[TrainSource], split: dict[str, list[str]]) -> Statistics:
-    """Statistics of the training split of every dataset, combined with the mixture weights."""
+def compute_statistics(
+    sources: Sequence[TrainSource],
+    split: dict[str, list[str]],
+    subsample: float = 1.0,
+    seed: int = 0,
+    workers: int = 1,
+    rank: int = 0,
+    world_size: int = 1,
+    gather: Gather | None = None,
+) -> Statistics:
+    """Statistics of the training split of every dataset, combined with the mixture weights (each
+    dataset weighs its training samples × its weight). Streamed and parallel over ``workers``
+    processes and the ranks (`handvla.data.statistics`): every rank returns the same result;
+    ``subsample`` < 1 takes a seeded episode subset of each human dataset."""
     stats, sizes = [], []
     for src in sources:
         val = set(split.get(src.name, ()))
         if src.kind == "robot":
-            episodes = [read_tele_episode(p) for p in _robot_train_files(src, val)]
-            stats.append(robot_statistics(episodes, src.name, total=len(episodes)))
-            sizes.append(sum(e.num_frames - 1 for e in episodes))
+            tasks = robot_tasks(_robot_train_files(src, val))
+            acc, samples = accumulate(
+                tasks, "robot", seed, workers, rank, world_size, gather, desc=f"statistics {src.name}"
+            )
+            stats.append(finish_robot(acc, src.name, len(tasks)))
+            sizes.append(samples)
         else:
-            pairs = src.source.index.index_frame_pair
-            ids = src.source.index.index_to_episode_id
-            groups = [
-                (src.source.episode(str(ids[e])), pairs[pairs[:, 0] == e, 1])
-                for e in np.unique(pairs[:, 0])
-                if str(ids[e]) not in val
-            ]
-            stats.append(human_statistics(groups, src.name, total=len(groups)))
+            stats.append(
+                source_statistics(src.source, val, subsample, seed, workers, rank, world_size, gather)
+            )
             sizes.append(len(_train_frames(src, val)))
     if len(stats) == 1:
         return stats[0]
@@ -236,7 +246,7 @@ def compute_statistics(sources: Sequence[TrainSource], split: dict[str, list[str
 
 
 class FrameSubset(Dataset):
-    """``base`` restricted to ``indices`` (the training frames), forwarding ``set_epoch``."""
+    """``base`` restricted to ``indices`` (the training frames), forwarding ``draw``."""
 
     def __init__(self, base: Dataset, indices: np.ndarray):
         self.base = base
@@ -245,17 +255,17 @@ class FrameSubset(Dataset):
     def __len__(self) -> int:
         return len(self.indices)
 
-    def set_epoch(self, epoch: int) -> None:
-        if hasattr(self.base, "set_epoch"):
-            self.base.set_epoch(epoch)
-
     def __getitem__(self, i: int) -> dict[str, Any]:
         return self.base[int(self.indices[int(i)])]
 
+    def draw(self, i: int, draw: int) -> dict[str, Any]:
+        return self.base.draw(int(self.indices[int(i)]), draw)
 
-class EpochMixture(Dataset):
-    """Datasets addressed by ``(dataset id, index, epoch)``: the epoch travels with the index, so
-    seeded augmentation stays right in persistent workers."""
+
+class DrawMixture(Dataset):
+    """Datasets addressed by ``(dataset id, index, draw)``: ``draw`` numbers the draws of the run
+    (`MicroBatchSchedule`), so a dataset with random choices (``draw`` method) seeds them per draw, and
+    an index drawn twice is augmented twice afresh; datasets without randomness are indexed."""
 
     def __init__(self, datasets: Sequence[Dataset]):
         self.datasets = list(datasets)
@@ -268,10 +278,10 @@ class EpochMixture(Dataset):
         return sum(self.sizes)
 
     def __getitem__(self, item: tuple[int, int, int]) -> dict[str, Any]:
-        dataset_id, index, epoch = item
+        dataset_id, index, draw = item
         ds = self.datasets[dataset_id]
-        if hasattr(ds, "set_epoch"):
-            ds.set_epoch(epoch)
+        if hasattr(ds, "draw"):
+            return ds.draw(index, draw)
         return ds[index]
 
 
@@ -282,7 +292,7 @@ def build_datasets(
     data: DataSection,
     seed: int,
     load_images: bool = True,
-) -> EpochMixture:
+) -> DrawMixture:
     """The training frames of every dataset, normalised with ``statistics``."""
     augment = (
         AugmentConfig(color_prob=data.color_prob, state_mask_prob=data.state_mask_prob)
@@ -307,7 +317,7 @@ def build_datasets(
                 HumanFrameDataset(src.source, statistics, augment, load_images=load_images, seed=seed), frames
             )
         out.append(ds)
-    return EpochMixture(out)
+    return DrawMixture(out)
 
 
 # ------------------------------------------------------------------ micro-batches
@@ -363,13 +373,18 @@ class MicroBatchSchedule(Sampler[list[tuple[int, int, int]]]):
         return step * self.per_step + self.rank * self.accumulation + m
 
     def __iter__(self) -> Iterator[list[tuple[int, int, int]]]:
+        """Micro-batches of ``(dataset id, index, draw)``; ``draw`` is the item's position in the run's
+        stream of items (all ranks), a function of the step only, so a resumed run draws the same."""
         step = self.start_step
+        per_epoch = self.steps_per_epoch * self.per_step * self.micro_batch
         while True:
             epoch, within = divmod(step, self.steps_per_epoch)
             items = self.sampler.epoch_items(epoch)
             for s in range(within, self.steps_per_epoch):
                 for m in range(self.accumulation):
                     b = s * self.per_step + self.rank * self.accumulation + m
-                    chunk = items[b * self.micro_batch : (b + 1) * self.micro_batch]
-                    yield [(int(d), int(j), epoch) for d, j in chunk]
+                    start = b * self.micro_batch
+                    chunk = items[start : start + self.micro_batch]
+                    first = epoch * per_epoch + start
+                    yield [(int(d), int(j), first + k) for k, (d, j) in enumerate(chunk)]
             step = (epoch + 1) * self.steps_per_epoch

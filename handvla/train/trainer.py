@@ -117,6 +117,18 @@ def _all_mean(values: torch.Tensor, env: Dist) -> torch.Tensor:
     return values
 
 
+def _all_gather(obj: object) -> list[object]:
+    """Every rank's ``obj``, in rank order (the statistics' partial sums)."""
+    out: list[object] = [None] * dist.get_world_size()
+    dist.all_gather_object(out, obj)
+    return out
+
+
+def _statistics_workers() -> int:
+    """This process's CPUs shared among the ranks of its node (torchrun's ``LOCAL_WORLD_SIZE``)."""
+    return max(1, len(os.sched_getaffinity(0)) // int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+
+
 # ------------------------------------------------------------------ model
 
 
@@ -370,7 +382,16 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
     if latest is not None and statistics_path.is_file():
         statistics = Statistics.load(statistics_path)
     elif config.data.statistics == "compute":
-        statistics = compute_statistics(sources, excluded)
+        statistics = compute_statistics(
+            sources,
+            excluded,
+            config.data.statistics_subsample,
+            config.data.split_seed,
+            config.data.statistics_workers or _statistics_workers(),
+            env.rank,
+            env.world_size,
+            _all_gather,
+        )
     elif config.data.statistics == "init":
         if init_stats is None:
             raise ConfigError("data.statistics=init, but the initial model has no statistics")

@@ -21,14 +21,14 @@ from torch import nn
 from handvla.actions.normalization import Statistics
 from handvla.data.collate import VLACollator
 from handvla.train.config import DataSection
-from handvla.train.data import EpochMixture, TrainSource, build_datasets, micro_batch_seed
+from handvla.train.data import DrawMixture, TrainSource, build_datasets, micro_batch_seed
 
 
 @dataclasses.dataclass(frozen=True)
 class ValidationSet:
-    """The fixed frames of a run's validation loss: ``items`` address `EpochMixture` entries."""
+    """The fixed frames of a run's validation loss: ``items`` address `DrawMixture` entries."""
 
-    mixture: EpochMixture
+    mixture: DrawMixture
     items: list[tuple[int, int, int]]
 
 
@@ -46,10 +46,10 @@ def build_validation_set(
         return None
     others = {s.name: sorted(set(s.episode_ids) - set(split[s.name])) for s in held}
     mixture = build_datasets(held, others, statistics, dataclasses.replace(data, augment=False), seed=seed)
-    everything = [(d, i, 0) for d, size in enumerate(mixture.sizes) for i in range(size)]
+    everything = [(d, i) for d, size in enumerate(mixture.sizes) for i in range(size)]
     n = min(max_samples, len(everything))
     picks = np.unique(np.linspace(0, len(everything) - 1, n).round().astype(np.int64))
-    return ValidationSet(mixture, [everything[int(i)] for i in picks])
+    return ValidationSet(mixture, [(*everything[int(p)], int(p)) for p in picks])  # draw = position
 
 
 def _shard(items: list, rank: int, world: int) -> list:

@@ -9,6 +9,7 @@ from handvla.data.label_transform import flip_instruction, flip_sample, swap_lef
 from handvla.data.virtual_camera import (
     VirtualCameraConfig,
     normalized_intrinsics,
+    sample_centre,
     sample_virtual_camera,
     trajectory_box,
     warp_image,
@@ -161,3 +162,21 @@ def test_colour_words_restrict_the_hue():
 
 def test_random_rotation_helper_is_proper():
     assert np.allclose(np.linalg.det(random_rotations(3, np.random.default_rng(0))), 1.0)
+
+
+def test_centre_is_uniform_in_image_coordinates_and_clamped_to_the_nearest_bound():
+    fov_src, fov_tgt = np.radians(100.0), np.radians(50.0)
+    focal = 0.5 / np.tan(fov_src / 2)  # normalised, centred principal point
+    valid = 0.5 + focal * np.tan(np.array([-0.5, 0.5]) * (fov_src - fov_tgt))
+    rng = np.random.default_rng(0)
+    small_box = np.array([0.49, 0.51])  # fits anywhere: the whole valid range is allowed
+    draws = np.array([sample_centre(fov_src, fov_tgt, focal, 0.5, small_box, rng) for _ in range(4000)])
+    assert draws.min() >= valid[0] and draws.max() <= valid[1]
+    quarters = np.histogram(draws, bins=4, range=tuple(valid))[0] / len(draws)
+    np.testing.assert_allclose(quarters, 0.25, atol=0.03)  # flat in coordinates, not in angle
+    # a box far to the right of where the axis may go: the right bound, not the box centre
+    far = np.array([0.97, 0.99])
+    half = np.tan(fov_tgt / 2) * focal
+    assert far[1] - half > valid[1]
+    assert sample_centre(fov_src, fov_tgt, focal, 0.5, far, rng) == valid[1]
+    assert sample_centre(fov_src, fov_tgt, focal, 0.5, 1.0 - far[::-1], rng) == valid[0]
