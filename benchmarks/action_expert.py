@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import importlib.abc
 import importlib.machinery
-import statistics
 import sys
 import time
 import types
@@ -38,6 +37,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch.profiler import ProfilerActivity, profile
 
@@ -115,7 +115,7 @@ def _time_ms(
                 torch.cuda.synchronize()
             if i >= warmup:
                 times[name].append((time.perf_counter() - start) * 1e3)
-    return {name: (statistics.median(t), min(t)) for name, t in times.items()}
+    return {name: (float(np.median(t)), min(t)) for name, t in times.items()}
 
 
 def copy_bandwidth_gbs(device: torch.device, mib: int = 512, runs: int = 5) -> float:

@@ -8,11 +8,12 @@ Usage: ``.venv/bin/python benchmarks/report_index.py [--videos 100] [--frames 90
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
 import time
 from dataclasses import asdict
 from pathlib import Path
+
+import numpy as np
 
 from handvla.episodes.dataset_dir import DatasetDir, DatasetInfo, VideoSource
 from handvla.episodes.slicing import slice_episode
@@ -73,7 +74,7 @@ def main() -> None:
             times.append(time.perf_counter() - start)
         episodes = sum(len(r.get("episode_summaries", [])) for r in dataset.read_manifest())
         print(
-            f"{args.videos} videos, {episodes} episodes: dataset page {statistics.median(times):.3f} s "
+            f"{args.videos} videos, {episodes} episodes: dataset page {float(np.median(times)):.3f} s "
             f"(median of {args.runs}; min {min(times):.3f} s), {path.stat().st_size / 1e6:.2f} MB"
         )
 
