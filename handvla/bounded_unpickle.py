@@ -26,7 +26,8 @@ most ``max_object_arrays`` of the `PickleFormat` are admitted); a dtype's state 
 state for that type.
 
 A `PickleFormat` may admit more, for files that hold objects of other libraries (MANO's chumpy and
-SciPy objects, `handvla.hands.mano_pickle`): ``set(items)`` calls (how Python 2 pickled sets), and
+SciPy objects, `handvla.hands.mano_pickle`): ``set(items)`` calls (how Python 2 pickled sets), calls of
+its own checked functions standing for a library's reconstructors (`PickleFormat.calls`), and
 instances of its `PickledClass` es, made as protocol 2 makes instances (``NEWOBJ`` of the class with
 no arguments) and given their state by one ``BUILD``. No code of those classes exists here: the
 instance is a placeholder until its ``BUILD``, where the class's ``from_state`` turns the loaded state
@@ -102,7 +103,10 @@ class PickleFormat:
     ``name`` is the files' name in errors ("episode files"); ``encoding`` decodes Python-2 strings
     as `pickle.load`'s argument does (``"latin1"`` for numpy data pickled by Python 2, ``"bytes"``);
     ``max_object_arrays`` bounds the 0-d object arrays; ``set_calls`` admits ``set(items)``;
-    ``classes`` maps the ``(module, name)`` a pickle may name to the `PickledClass` it stands for.
+    ``classes`` maps the ``(module, name)`` a pickle may name to the `PickledClass` it stands for;
+    ``calls`` maps the ``(module, name)`` of a function a pickle may call (``REDUCE``) to the checked
+    function called instead: it gets the built arguments and returns the value, or raises ValueError
+    saying what is wrong with them (it must build that value only from parts it has checked).
     """
 
     name: str
@@ -110,6 +114,7 @@ class PickleFormat:
     max_object_arrays: int = 0
     set_calls: bool = False
     classes: Mapping[tuple[str, str], PickledClass] = field(default_factory=dict)
+    calls: Mapping[tuple[str, str], Callable[..., Any]] = field(default_factory=dict)
 
 
 class _Instance:
@@ -357,6 +362,8 @@ class _Machine:
             return NUMPY_GLOBALS[key]
         if key in fmt.classes:
             return fmt.classes[key]
+        if key in fmt.calls:
+            return fmt.calls[key]
         if fmt.set_calls and key in _SET_GLOBALS:
             return builtins.set
         raise self.refuse(
@@ -375,6 +382,12 @@ class _Machine:
             return self.scalar(*args)
         if func is builtins.set:
             return self.new_set(*args)
+        if any(func is f for f in self.fmt.calls.values()):
+            self.settled(list(args))
+            try:
+                return func(*args)
+            except (TypeError, ValueError) as err:
+                raise self.refuse(f"{_name_of(func)}: {err}") from None
         raise self.refuse(f"refused to call {_name_of(func)}")
 
     def reconstruct(self, cls: Any, shape: Any, typecode: Any) -> np.ndarray:
