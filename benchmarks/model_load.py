@@ -7,7 +7,7 @@ The model: a PaliGemma-2 between the tiny one and the 3B one (SigLIP 768 x 6 lay
 Gemma-2 1024 x 12 layers, the tiny tokenizer) with the official DiT-B action expert, randomly
 initialised and written once with ``save_pretrained`` (float32 weights). Each load runs in a fresh
 process, which reports its RSS after the imports (before the load), its RSS after the load, the peak
-RSS of its whole life (``ru_maxrss``: the high-water mark, which includes mapped file pages that were
+RSS of its whole life (``VmHWM``: the high-water mark, which includes mapped file pages that were
 read) and the load time. The page cache is warm (the file was just written or read), so the time
 is the copy, not the disk. The issue's target is a peak of at most 1.25 x the weight file + 1 GB.
 
@@ -23,7 +23,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import shutil
 import subprocess
 import sys
@@ -42,8 +41,14 @@ def rss_bytes() -> int:
 
 
 def peak_bytes() -> int:
-    """Peak RSS of this process (``ru_maxrss`` is in KiB on Linux)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    """Peak RSS of this process's address space (``VmHWM`` of ``/proc/self/status``, in KiB).
+
+    Not ``ru_maxrss``: Linux carries it over fork and exec, so a child started by a parent that has
+    just built the model would report the parent's peak."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError("/proc/self/status has no VmHWM line (the benchmark needs Linux)")
 
 
 def build(directory: Path) -> None:
