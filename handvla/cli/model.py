@@ -49,3 +49,27 @@ def model_import_official(
     with clean_errors():
         path = import_official(source, out, backbone)
     typer.echo(f"wrote {path}")
+
+
+@app.command("export-official")
+def model_export_official(
+    model_dir: Annotated[
+        Path, typer.Argument(help="A model directory (model init / import-official / train).")
+    ],
+    out: Annotated[Path, typer.Argument(help="The release directory to write.")],
+    vlm: Annotated[
+        str | None,
+        typer.Option(
+            help="The PaliGemma-2 repository the config names for the backbone files (default: the "
+            "imported release's, else google/paligemma2-3b-mix-224)."
+        ),
+    ] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an earlier export at OUT.")] = False,
+) -> None:
+    """Write a model directory in the official VITRA release layout (configs/config.json,
+    checkpoints/vitra-vla-3b.pt with transformers-4.47 keys, statistics/dataset_statistics.json)."""
+    from handvla.model.official_export import export_official
+
+    with clean_errors():
+        path = export_official(model_dir, out, vlm, overwrite)
+    typer.echo(f"wrote {path}")

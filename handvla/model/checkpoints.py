@@ -8,6 +8,8 @@ Our layout::
       model.safetensors   every weight (transformers-5 key layout for the backbone)
       statistics.json     normalisation statistics (official JSON layout)
       processor/          tokenizer + image processor (PaliGemmaProcessor.save_pretrained)
+      official_config.json  only in an imported model: the release's configs/config.json as it was,
+                          which `handvla.model.official_export` starts from when exporting it again
 
 The official release has ``configs/config.json``, ``checkpoints/*.pt`` (a plain state dict in the
 transformers-4.47 key layout) and ``statistics/dataset_statistics.json``, and no backbone config,
@@ -54,6 +56,7 @@ CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 STATISTICS_FILE = "statistics.json"
 PROCESSOR_DIR = "processor"
+OFFICIAL_CONFIG_FILE = "official_config.json"
 TIED_KEY = "backbone.lm_head.weight"
 EMBED_KEY = "backbone.model.language_model.embed_tokens.weight"
 
@@ -94,10 +97,12 @@ def write_model_files(
     state_dict: Mapping[str, Tensor],
     processor: Any | None = None,
     statistics: Statistics | None = None,
+    official_config: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write a model directory from a config and a full state dict, without a model: what FSDP
     training gathers on rank 0 is written as it is. The tied ``lm_head`` is stored once, as the
     embedding table (`read_model_dir` and `load_weights_strict` accept either name).
+    ``official_config`` (an imported release's config) is kept as ``official_config.json``.
 
     Atomic: everything goes into a hidden sibling directory first, which then replaces ``directory``.
     That directory is created with mode ``0o777`` less the user's umask (not ``tempfile``'s private
@@ -119,6 +124,8 @@ def write_model_files(
             statistics.save(tmp / STATISTICS_FILE)
         if processor is not None:
             processor.save_pretrained(str(tmp / PROCESSOR_DIR))
+        if official_config is not None:
+            (tmp / OFFICIAL_CONFIG_FILE).write_text(json.dumps(official_config, indent=1))
         if directory.exists():
             shutil.rmtree(directory)
         tmp.rename(directory)
@@ -237,6 +244,10 @@ def import_official(source: str | Path, out: str | Path, backbone_dir: str | Pat
         official = json.loads(config_path.read_text())
     except FileNotFoundError:
         raise CheckpointError(f"{source}: not an official release (no configs/config.json)") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{config_path}: not valid JSON ({exc})") from None
+    if not isinstance(official, dict):
+        raise CheckpointError(f"{config_path}: expected a JSON object")
     checkpoints = sorted((source / "checkpoints").glob("*.pt")) or sorted(source.glob("*.pt"))
     if not checkpoints:
         raise CheckpointError(f"{source}: no checkpoints/*.pt")
@@ -287,4 +298,4 @@ def import_official(source: str | Path, out: str | Path, backbone_dir: str | Pat
     tensors = {k: v.float() if v.is_floating_point() else v for k, v in state_dict.items()}
     stats_path = source / "statistics" / "dataset_statistics.json"
     statistics = Statistics.load(stats_path) if stats_path.is_file() else None
-    return write_model_files(out, config, tensors, processor, statistics)
+    return write_model_files(out, config, tensors, processor, statistics, official_config=official)
