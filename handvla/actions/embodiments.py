@@ -33,6 +33,8 @@ MANO_FINGER_JOINTS = (
     "ring1", "ring2", "ring3", "thumb1", "thumb2", "thumb3",
 )  # fmt: skip
 WRIST_DIMS = 6
+#: The name of the identity embodiment: human hands, in the layout the model's unified spaces extend.
+HUMAN = "human"
 
 
 class EmbodimentError(ValueError):
@@ -183,6 +185,22 @@ def _parse(raw: object, source: str) -> Embodiment:
         return Embodiment(name=raw["name"], hand_dim=int(hand_dim), joints=tuple(joints))
     except EmbodimentError as exc:
         raise EmbodimentError(f"{source}: {exc}") from None
+
+
+def embodiment_to_json(embodiment: Embodiment) -> dict:
+    """The description of ``embodiment`` in the file format above (joints by index), so a model
+    directory names its hand in full, whether built in or read from a file."""
+    return {
+        "name": embodiment.name,
+        "hand_dim": embodiment.hand_dim,
+        "joints": [{"robot": j.robot, "human": j.human, "sign": int(j.sign)} for j in embodiment.joints],
+    }
+
+
+def embodiment_from_json(raw: object, source: str = "embodiment") -> Embodiment:
+    """The embodiment of a description (`embodiment_to_json`, or a file's content); errors name
+    ``source``."""
+    return _parse(raw, source)
 
 
 def load_embodiment(name_or_path: str | Path) -> Embodiment:

@@ -1,6 +1,7 @@
 """Collation of dataset items into model batches (official ``PaddedCollatorForHandPrediction``).
 
-Batch: ``pixel_values [B, 3, S, S]``, ``input_ids [B, L]`` (right-padded with the pad id),
+Batch (key names in `handvla.data.keys`): ``pixel_values [B, 3, S, S]``, ``input_ids [B, L]``
+(right-padded with the pad id),
 ``attention_mask [B, L]`` bool (``input_ids != pad``), ``actions [B, 16, 192]``,
 ``action_masks [B, 16, 192]``, ``current_state [B, 212]``, ``current_state_mask [B, 212]``,
 ``fov [B, 2]``, and ``dataset_names`` (list of str). The processor (tokenizer + image processor) is
@@ -17,9 +18,8 @@ import torch
 from PIL import Image
 from transformers import PaliGemmaProcessor
 
+from handvla.data import keys
 from handvla.model.vlm_inputs import collate_vlm, process_sample
-
-_ARRAYS = ("actions", "action_masks", "current_state", "current_state_mask", "fov")
 
 
 class VLACollator:
@@ -31,16 +31,19 @@ class VLACollator:
         self.max_length = max_length
 
     def __call__(self, items: Sequence[dict[str, Any]]) -> dict[str, Any]:
-        missing = [i for i, item in enumerate(items) if "image" not in item]
+        missing = [i for i, item in enumerate(items) if keys.IMAGE not in item]
         if missing:
             raise ValueError(f"items {missing} carry no image (build the dataset with load_images=True)")
         vlm = collate_vlm(
-            [process_sample(self.processor, Image.fromarray(it["image"]), it["instruction"]) for it in items],
+            [
+                process_sample(self.processor, Image.fromarray(it[keys.IMAGE]), it[keys.INSTRUCTION])
+                for it in items
+            ],
             pad_token_id=self.pad_token_id,
             max_length=self.max_length,
         )
         batch: dict[str, Any] = dict(vlm)
-        for key in _ARRAYS:
+        for key in keys.MODEL_ARRAYS:
             batch[key] = torch.from_numpy(np.stack([it[key] for it in items]))
-        batch["dataset_names"] = [it["dataset_name"] for it in items]
+        batch[keys.DATASET_NAMES] = [it[keys.DATASET_NAME] for it in items]
         return batch

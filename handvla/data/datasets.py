@@ -1,8 +1,9 @@
-"""Torch datasets of training samples, normalised and padded to the model's unified spaces.
+"""Torch datasets of training samples, normalised and padded to the model's unified spaces by the
+transform stack the model directory records (`handvla.data.transforms`, the one the predictor uses).
 
-Every item is a dict (official spec §3.4 step 11, §4.1)::
+Every item is a dict (official spec §3.4 step 11, §4.1; key names in `handvla.data.keys`)::
 
-    image               (H, W, 3) uint8 RGB observation (absent when images are not loaded)
+    image               (h, w, 3) uint8 RGB, short side 224 (absent when images are not loaded)
     instruction         str, "Left hand: ... Right hand: ..."
     actions             (16, 192) float32, normalised, masked entries 0
     action_masks        (16, 192) bool
@@ -32,12 +33,13 @@ from typing import Any
 import numpy as np
 from torch.utils.data import Dataset
 
-from handvla.actions.embodiments import Embodiment
+from handvla.actions.embodiments import HUMAN, Embodiment
 from handvla.actions.normalization import Statistics
-from handvla.actions.unified import pad_actions, pad_human_state
 from handvla.data.augment import AugmentConfig, training_sample
+from handvla.data.records import Sample
 from handvla.data.robot_sample import read_tele_episode, robot_sample
 from handvla.data.sources import EpisodeSource
+from handvla.data.transforms import TransformError, TransformStack, default_stack
 from handvla.video.reader import VideoReader
 
 DRAW_STREAM = 1  # seed word that keeps per-draw generators apart from the per-epoch ones
@@ -71,23 +73,22 @@ class _Readers:
         self.__init__(state["size"])
 
 
-def _item(instruction: str, image, actions, action_masks, state, state_mask, fov, name) -> dict[str, Any]:
-    item = {
-        "instruction": instruction,
-        "actions": np.asarray(actions, dtype=np.float32),
-        "action_masks": np.asarray(action_masks, dtype=bool),
-        "current_state": np.asarray(state, dtype=np.float32),
-        "current_state_mask": np.asarray(state_mask, dtype=bool),
-        "fov": np.asarray(fov, dtype=np.float32),
-        "dataset_name": name,
-    }
-    if image is not None:
-        item["image"] = image
-    return item
+def _stack(
+    transforms: TransformStack | None, statistics: Statistics, embodiment: Embodiment | None
+) -> TransformStack:
+    """``transforms``, or the default stack of ``statistics`` (checked against the embodiment)."""
+    if transforms is None:
+        statistics.expect("human" if embodiment is None else "robot")
+        return default_stack(statistics, embodiment)
+    expected = HUMAN if embodiment is None else embodiment.name
+    if transforms.embodiment != expected:
+        raise TransformError(f"{transforms.embodiment} transforms given to a {expected} dataset")
+    return transforms
 
 
 class HumanFrameDataset(Dataset):
-    """The (episode, frame) samples of one human-data source."""
+    """The (episode, frame) samples of one human-data source, through the transform stack
+    (``transforms``; by default normalisation with ``statistics``, padding and the image resize)."""
 
     def __init__(
         self,
@@ -96,9 +97,11 @@ class HumanFrameDataset(Dataset):
         augment: AugmentConfig | None = None,
         load_images: bool = True,
         seed: int = 0,
+        transforms: TransformStack | None = None,
     ):
         self.source = source
-        self.statistics = statistics.expect("human")
+        self.statistics = statistics
+        self.transforms = _stack(transforms, statistics, None)
         self.augment = augment
         self.load_images = load_images
         self.seed = seed
@@ -111,42 +114,33 @@ class HumanFrameDataset(Dataset):
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
+    def _rng(self, index: int, draw: int | None) -> np.random.Generator:
+        if draw is None:
+            return np.random.default_rng([self.seed, self.epoch, int(index)])
+        return np.random.default_rng([self.seed, DRAW_STREAM, int(draw)])
+
     def __getitem__(self, index: int) -> dict[str, Any]:
-        return self._item(index, np.random.default_rng([self.seed, self.epoch, int(index)]))
+        return self.transforms(self.raw(index)).item(self.source.name)
 
     def draw(self, index: int, draw: int) -> dict[str, Any]:
         """Item ``index`` as the run's ``draw``-th draw (a number the sampler owns, unique per draw):
         its random choices are seeded by ``(seed, draw)``, not by the index."""
-        return self._item(index, np.random.default_rng([self.seed, DRAW_STREAM, int(draw)]))
+        return self.transforms(self.raw(index, draw)).item(self.source.name)
 
-    def _item(self, index: int, rng: np.random.Generator) -> dict[str, Any]:
+    def raw(self, index: int, draw: int | None = None) -> Sample:
+        """The raw (augmented, not normalised) sample behind item ``index`` (of ``draw``)."""
         episode_id, episode, frame = self.source.sample(int(index))
         image = None
         if self.load_images:
             path, inner = self.source.video_frame(episode_id, episode, frame)
             image = self._readers.frame(path, inner)
-        sample = training_sample(episode, frame, rng, self.augment, image)
-        actions, action_masks = pad_actions(
-            self.statistics.normalize_action(sample.action_list), sample.action_mask
-        )
-        state, state_mask = pad_human_state(
-            self.statistics.normalize_state(sample.current_state), sample.current_state_mask
-        )
-        return _item(
-            sample.instruction,
-            sample.image,
-            actions,
-            action_masks,
-            state,
-            state_mask,
-            sample.fov,
-            self.source.name,
-        )
+        return training_sample(episode, frame, self._rng(index, draw), self.augment, image)
 
 
 class RobotFrameDataset(Dataset):
     """Every frame of teleoperation episodes (``<id>.h5`` + video), mapped onto the human layout
-    through ``embodiment``. Robot samples are not augmented (no hand trajectory to keep in view)."""
+    through ``embodiment`` by the transform stack. Robot samples are not augmented (no hand
+    trajectory to keep in view)."""
 
     def __init__(
         self,
@@ -155,9 +149,11 @@ class RobotFrameDataset(Dataset):
         embodiment: Embodiment,
         load_images: bool = True,
         name: str = "robot",
+        transforms: TransformStack | None = None,
     ):
-        self.statistics = statistics.expect("robot")
+        self.statistics = statistics
         self.embodiment = embodiment
+        self.transforms = _stack(transforms, statistics, embodiment)
         self.load_images = load_images
         self.name = name
         self.episodes = [read_tele_episode(p) for p in episode_files]
@@ -168,19 +164,14 @@ class RobotFrameDataset(Dataset):
         return len(self._pairs)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
+        return self.transforms(self.raw(index)).item(self.name)
+
+    def raw(self, index: int) -> Sample:
+        """The raw robot sample behind item ``index``."""
         e, frame = self._pairs[int(index)]
         episode = self.episodes[e]
         image = self._readers.frame(episode.video_path, frame) if self.load_images else None
-        sample = robot_sample(episode, frame, image)
-        actions, action_masks = self.embodiment.actions_to_human(
-            self.statistics.normalize_action(sample.action_list), sample.action_mask
-        )
-        state, state_mask = self.embodiment.state_to_human(
-            self.statistics.normalize_state(sample.current_state), sample.current_state_mask
-        )
-        return _item(
-            sample.instruction, image, actions, action_masks, state, state_mask, sample.fov, self.name
-        )
+        return robot_sample(episode, frame, image, embodiment=self.embodiment.name)
 
 
 class MixtureDataset(Dataset):

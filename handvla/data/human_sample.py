@@ -2,47 +2,20 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
-
 import numpy as np
 
 from handvla.actions.human import human_labels
 from handvla.actions.instruction import main_hand_caption, make_instruction, sub_hand_caption
 from handvla.actions.layout import CHUNK, SIDES
+from handvla.data.records import Sample
 from handvla.episodes.records import Episode
 from handvla.geometry import fov_from_intrinsics, resize_intrinsics
 
-
-@dataclass
-class HumanSample:
-    """A sample before normalisation and padding.
-
-    ``action_list`` ``(16, 102)``, ``action_mask`` ``(16, 2)`` bool, ``current_state`` ``(122,)``,
-    ``current_state_mask`` ``(2,)`` bool (left, right), ``fov`` ``(2,)`` float32 radians
-    (horizontal, vertical), ``intrinsics`` ``(3, 3)`` px of the observation image, ``image``
-    ``(H, W, 3)`` uint8 or None when frames are not loaded.
-    """
-
-    instruction: str
-    action_list: np.ndarray
-    action_mask: np.ndarray
-    current_state: np.ndarray
-    current_state_mask: np.ndarray
-    fov: np.ndarray
-    intrinsics: np.ndarray
-    image: np.ndarray | None = None
-
-    def to_json(self) -> dict[str, Any]:
-        """The labels as JSON-ready lists (no image)."""
-        return {
-            "instruction": self.instruction,
-            "action_list": self.action_list.tolist(),
-            "action_mask": self.action_mask.tolist(),
-            "current_state": self.current_state.tolist(),
-            "current_state_mask": self.current_state_mask.tolist(),
-            "fov": self.fov.astype(float).tolist(),
-        }
+#: A human training sample before normalisation and padding (`Sample` of the human embodiment):
+#: ``action_list`` ``(16, 102)``, ``action_mask`` ``(16, 2)`` bool, ``current_state`` ``(122,)``,
+#: ``current_state_mask`` ``(2,)`` bool (left, right), ``fov`` ``(2,)`` float32 radians, ``intrinsics``
+#: ``(3, 3)`` px of the observation image, ``image`` ``(H, W, 3)`` uint8 or None.
+HumanSample = Sample
 
 
 def episode_hands(episode: Episode) -> dict[str, dict[str, np.ndarray]]:
@@ -83,7 +56,7 @@ def human_sample(
     image_size: tuple[int, int] | None = None,
     image: np.ndarray | None = None,
     chunk: int = CHUNK,
-) -> HumanSample:
+) -> Sample:
     """The sample of observation ``frame`` of ``episode``, without augmentation.
 
     ``image_size`` ``(height, width)`` is the decoded frame size (taken from ``image`` when given;
@@ -100,7 +73,7 @@ def human_sample(
     if image is not None:
         image_size = image.shape[:2]
     K = episode.intrinsics if image_size is None else resize_intrinsics(episode.intrinsics, image_size)
-    return HumanSample(
+    return Sample(
         instruction=instruction,
         action_list=labels.actions,
         action_mask=labels.action_mask,

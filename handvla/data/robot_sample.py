@@ -26,8 +26,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from handvla.actions.embodiments import XHAND
 from handvla.actions.human import hand_window
 from handvla.actions.layout import CHUNK, SIDES, XHAND_HAND_DIM
+from handvla.data.records import Sample
 from handvla.geometry import (
     axis_angle_to_matrix,
     fov_from_intrinsics,
@@ -137,25 +139,20 @@ def read_tele_episode(path: str | Path) -> TeleEpisode:
         )
 
 
-@dataclass
-class RobotSample:
-    """``action_list`` ``(16, 36)``, ``action_mask`` ``(16, 2)``, ``current_state`` ``(36,)``,
-    ``current_state_mask`` ``(2,)``, ``fov`` ``(2,)`` float32 rad, ``intrinsics`` ``(3, 3)``."""
-
-    instruction: str
-    action_list: np.ndarray
-    action_mask: np.ndarray
-    current_state: np.ndarray
-    current_state_mask: np.ndarray
-    fov: np.ndarray
-    intrinsics: np.ndarray
-    image: np.ndarray | None = None
+#: A robot training sample (`Sample` of a robot hand): ``action_list`` ``(16, 36)``, ``action_mask``
+#: ``(16, 2)``, ``current_state`` ``(36,)``, ``current_state_mask`` ``(2,)``, ``fov`` ``(2,)`` float32 rad.
+RobotSample = Sample
 
 
 def robot_sample(
-    episode: TeleEpisode, frame: int, image: np.ndarray | None = None, chunk: int = CHUNK
-) -> RobotSample:
-    """The sample of observation ``frame``: 16-step windows of both hands in the head camera."""
+    episode: TeleEpisode,
+    frame: int,
+    image: np.ndarray | None = None,
+    chunk: int = CHUNK,
+    embodiment: str = XHAND.name,
+) -> Sample:
+    """The sample of observation ``frame``: 16-step windows of both hands in the head camera, labelled
+    as a sample of ``embodiment`` (an 18-dim hand: 6 end-effector dims + 12 joints)."""
     T = episode.num_frames
     if not 0 <= frame < T:
         raise ValueError(f"{episode.path}: frame {frame} outside 0..{T - 1}")
@@ -183,7 +180,8 @@ def robot_sample(
             )
         state_mask[i] = window.kept[0]
     K = episode.intrinsics
-    return RobotSample(
+    return Sample(
+        embodiment=embodiment,
         instruction=episode.instruction,
         action_list=actions,
         action_mask=action_mask,
