@@ -34,6 +34,7 @@ COMMANDS = [
     ["eval", "offline"],
     ["bench", "grasp"],
     ["analyze"],
+    ["view"],
 ]
 
 

@@ -14,6 +14,7 @@ from handvla.cli.predict import predict
 from handvla.cli.process import demo, process
 from handvla.cli.serve import serve
 from handvla.cli.train import train_command
+from handvla.cli.view import view
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help=__doc__)
 app.add_typer(episodes.app, name="episodes")
@@ -30,6 +31,7 @@ app.command("hands")(hands)
 app.command("process")(process)
 app.command("demo")(demo)
 app.command("caption")(caption)
+app.command("view")(view)
 
 
 def main() -> None:

@@ -49,6 +49,10 @@ def predict(
     ] = None,
     fps: Annotated[float, typer.Option(help="Frame rate of the MP4.")] = 8.0,
     video: Annotated[bool, typer.Option(help="Write trajectories.mp4.")] = True,
+    rrd: Annotated[
+        Path | None,
+        typer.Option(help="Also write the prediction as a Rerun recording (pip install 'handvla[viz]')."),
+    ] = None,
     device: Device = DEFAULT_DEVICE,
     dtype: Dtype = DEFAULT_DTYPE,
     verbose: Verbose = False,
@@ -65,6 +69,10 @@ def predict(
     with clean_errors():
         # every input is checked before the model loads (seconds for a 3B model)
         check_samples(samples)
+        if rrd is not None:
+            from handvla.viz.rerun_log import require_rerun
+
+            require_rerun()
         target, precision = resolve(device, dtype)
         inputs = prepare_single_image(
             image, instruction, state_path=state, state_from_estimate=state_from_image, fov_deg=fov_deg,
@@ -76,6 +84,11 @@ def predict(
         result = predict_single_image(
             predictor, inputs, out, samples=samples, seed=seed, fps=fps, video=video
         )
+        if rrd is not None:
+            from handvla.viz.rerun_log import write_prediction_recording
+
+            write_prediction_recording(rrd, inputs, result)
+            result.files["rrd"] = rrd
     pred = result.prediction
     typer.echo(
         f"{pred.actions.shape[0]} samples x {pred.actions.shape[1] + 1} poses for "

@@ -1,0 +1,145 @@
+"""`handvla view` and `predict --rrd` recordings, read back with the Rerun SDK's own RRD reader."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from handvla.cli import app
+from handvla.episodes.demo import make_demo_dataset
+from handvla.episodes.npy_io import read_episode, write_episode
+from handvla.episodes.synthetic import make_synthetic_episode
+from handvla.video.writer import write_video
+
+rerun_chunk = pytest.importorskip("rerun.chunk", reason="rerun-sdk is not installed (the viz extra)")
+
+
+def read_rows(rrd: Path) -> tuple[Counter, dict[str, set[int]]]:
+    """Rows per entity path and the ``frame``/``step`` values each entity was logged at."""
+    rows: Counter = Counter()
+    times: dict[str, set[int]] = {}
+    for chunk in rerun_chunk.RrdReader(rrd).stream():
+        rows[chunk.entity_path] += chunk.num_rows
+        batch = chunk.to_record_batch()
+        for timeline in ("frame", "step"):
+            if timeline in batch.schema.names:
+                times.setdefault(chunk.entity_path, set()).update(batch.column(timeline).to_pylist())
+    return rows, times
+
+
+def frames_video(path: Path, n: int) -> Path:
+    rng = np.random.default_rng(0)
+    return write_video(path, (rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for _ in range(n)), fps=10)
+
+
+def test_dataset_recording_reads_back(tmp_path):
+    """A demo dataset with one video of three present: every episode's hands, kept flags, segments and
+    camera on its own frames; frames only for the video that exists, and a note naming the others."""
+    dataset = make_demo_dataset(tmp_path / "ds", num_episodes=6, num_frames=12).dataset
+    (dataset.video_dir).mkdir(exist_ok=True)
+    frames_video(dataset.video_path("synthetic-video-000"), 24)
+    rrd = tmp_path / "out.rrd"
+    result = CliRunner().invoke(app, ["view", str(dataset.root), "--rrd", str(rrd)])
+    assert result.exit_code == 0, result.output
+    assert "6 episodes, 72 frames, 24 video frames" in result.output
+    assert "synthetic-video-001.mp4 not found" in result.output
+    rows, times = read_rows(rrd)
+    for path in dataset.episode_files():
+        episode = read_episode(path)
+        frames = set(episode.video_decode_frame.tolist())
+        base = f"/world/{episode.video_name}/{path.stem}"
+        for side in ("left", "right"):
+            assert times[f"/episodes/{path.stem}/kept/{side}"] == frames
+            kept = episode.kept(side).astype(bool)
+            if kept.any():
+                # one row per frame: the skeleton where kept, a clear where not
+                assert rows[f"{base}/{side}/skeleton"] == episode.num_frames
+                assert rows[f"{base}/{side}/joints"] == episode.num_frames
+        assert times[f"/world/{episode.video_name}/camera"] >= frames
+        assert f"/episodes/{path.stem}/segments" in rows
+    images = {p: n for p, n in rows.items() if p.endswith("/camera/image")}
+    # the pinhole (static) of every video, the 24 decoded frames of the one video that exists
+    assert rows["/world/synthetic-video-000/camera/image"] == 1 + 1 + 24
+    assert rows["/world/synthetic-video-001/camera/image"] == 2  # pinholes only: no video
+    assert set(images) == {f"/world/synthetic-video-00{i}/camera/image" for i in range(3)}
+    assert times["/world/synthetic-video-000/camera/image"] == set(range(24))
+    assert "/notes" in rows
+
+
+def test_unkept_frames_are_cleared_and_wrist_path_breaks(tmp_path):
+    episode = make_synthetic_episode(10, seed=3, unkept_frames=(4, 5), video_name="vid")
+    path = write_episode(tmp_path / "Ego4D_vid_ep_000000.npy", episode)
+    frames_video(tmp_path / "vid.mp4", 10)
+    rrd = tmp_path / "one.rrd"
+    result = CliRunner().invoke(app, ["view", str(path), "--rrd", str(rrd)])
+    assert result.exit_code == 0, result.output
+    drawn, cleared, strips = set(), set(), None
+    for chunk in rerun_chunk.RrdReader(rrd).stream():
+        batch = chunk.to_record_batch()
+        if chunk.entity_path.endswith("/right/skeleton"):
+            frames = set(batch.column("frame").to_pylist())
+            if "LineStrips3D:strips" in batch.schema.names:
+                drawn |= frames
+            if "Clear:is_recursive" in batch.schema.names:
+                cleared |= frames
+        if chunk.entity_path.endswith("/right/wrist_path"):
+            strips = batch.column("LineStrips3D:strips").to_pylist()[0]
+    assert cleared == {4, 5} and drawn == set(range(10)) - {4, 5}
+    assert [len(s) for s in strips] == [4, 4]  # frames 0-3 and 6-9
+    rows, _ = read_rows(rrd)
+    assert rows["/world/vid/camera/image"] == 1 + 10
+
+
+def test_missing_video_is_a_note_not_an_error(tmp_path):
+    episode = make_synthetic_episode(6, seed=1, video_name="gone")
+    path = write_episode(tmp_path / "Ego4D_gone_ep_000000.npy", episode)
+    rrd = tmp_path / "x.rrd"
+    result = CliRunner().invoke(app, ["view", str(path), "--rrd", str(rrd)])
+    assert result.exit_code == 0, result.output
+    assert "gone.mp4 not found" in result.output and "--video" in result.output
+    rows, _ = read_rows(rrd)
+    assert rows["/world/gone/camera/image"] == 1
+    result = CliRunner().invoke(app, ["view", str(tmp_path / "nope.npy"), "--rrd", str(rrd)])
+    assert result.exit_code == 2 and "nope.npy" in result.output
+
+
+def test_mano_meshes_are_logged(tmp_path):
+    from handvla.hands.synthetic import write_synthetic_mano
+
+    npz, _ = write_synthetic_mano(tmp_path / "mano", np.random.default_rng(0))
+    episode = make_synthetic_episode(5, seed=2, video_name="m", both_hands=True)
+    path = write_episode(tmp_path / "Ego4D_m_ep_000000.npy", episode)
+    rrd = tmp_path / "m.rrd"
+    result = CliRunner().invoke(app, ["view", str(path), "--rrd", str(rrd), "--mano", str(npz)])
+    assert result.exit_code == 0, result.output
+    rows, _ = read_rows(rrd)
+    assert rows["/world/m/Ego4D_m_ep_000000/right/mesh"] == 5
+
+
+def test_prediction_recording(tmp_path):
+    from handvla.viz.rerun_log import log_prediction
+
+    rng = np.random.default_rng(0)
+    keypoints = {"right": rng.normal(0, 0.05, (2, 17, 21, 3)) + [0, 0, 0.5]}
+    K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    rrd = tmp_path / "p.rrd"
+    log_prediction(rrd, np.zeros((48, 64, 3), np.uint8), K, keypoints)
+    rows, times = read_rows(rrd)
+    for s in range(2):
+        assert times[f"/samples/{s}/right/skeleton"] == set(range(17))
+        assert rows[f"/samples/{s}/right/wrist_path"] == 1
+    assert rows["/camera/image"] == 2  # pinhole and image
+
+
+def test_official_example_recording(tmp_path, example_episode_path):
+    rrd = tmp_path / "ex.rrd"
+    result = CliRunner().invoke(app, ["view", str(example_episode_path), "--rrd", str(rrd)])
+    assert result.exit_code == 0, result.output
+    rows, times = read_rows(rrd)
+    video = "03cc49c3-a7d1-445b-9a2a-545c4fae6843"
+    assert times[f"/world/{video}/camera/image"] == set(range(25))
+    assert rows[f"/world/{video}/{example_episode_path.stem}/right/skeleton"] == 25
