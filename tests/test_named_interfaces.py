@@ -109,3 +109,11 @@ def test_cli_command_help(command):
     result = CliRunner().invoke(app, [*command, "--help"])
     assert result.exit_code == 0, result.output
     assert "Usage:" in result.output and "--help" in result.output
+
+
+def test_export_official_name_flag():
+    """issue 18: ``handvla episodes export-official DATASET ROOT [--official-name NAME]``."""
+    result = CliRunner().invoke(app, ["episodes", "export-official", "--help"], env={"COLUMNS": "300"})
+    assert result.exit_code == 0, result.output
+    assert "--official-name" in result.output and "[default: ego4d_other]" in result.output
+    assert "<ego4d_cooking_and_cleaning|egoexo4d|epic|ssv2|ego4d_other>" in result.output

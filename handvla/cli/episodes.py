@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from handvla.cli.common import EXIT_INVALID, clean_errors
+from handvla.official_layout import DEFAULT_OFFICIAL_NAME, OFFICIAL_DATASET_VIDEO_DIRS
+
+OfficialName = Enum("OfficialName", {name: name for name in OFFICIAL_DATASET_VIDEO_DIRS}, type=str)
+DEFAULT_EXPORT_NAME = OfficialName(DEFAULT_OFFICIAL_NAME)
 
 app = typer.Typer(
     no_args_is_help=True, add_completion=False, help="VITRA-1M episode files and dataset directories."
@@ -179,10 +184,22 @@ def episodes_sample(
 def episodes_export_official(
     dataset: Annotated[Path, typer.Argument(help="A handvla dataset directory.")],
     root: Annotated[Path, typer.Argument(help="The official VITRA-1M root to write (Annotation/, Video/).")],
+    official_name: Annotated[
+        OfficialName,
+        typer.Option(
+            "--official-name",
+            help="The official dataset name to export as (it fixes the video folder and extension).",
+        ),
+    ] = DEFAULT_EXPORT_NAME,
 ) -> None:
-    """Write the official layout (episodes and videos linked, official name prefixes, statistics)."""
+    """Write the official layout: episodes linked under official names, the videos linked or re-muxed
+    (never re-encoded) into the name's video folder with the extension the official loader wants, and
+    the statistics file."""
     from handvla.data.export_official import export_official
 
     with clean_errors():
-        annotation = export_official(dataset, root)
-    typer.echo(f"wrote {annotation} (videos under {root / 'Video'})")
+        result = export_official(dataset, root, official_name.value)
+    typer.echo(
+        f"wrote {result.annotation}, {result.statistics} and {result.linked + result.remuxed} videos under "
+        f"{result.video_dir} ({result.linked} linked, {result.remuxed} re-muxed)"
+    )

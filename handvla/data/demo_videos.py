@@ -32,13 +32,14 @@ def make_video_dataset(
     seed: int = 0,
     name: str = "gen",
     fps: float = 10,
+    video_pattern: str = "{video_name}.mp4",
+    codec: str = "libx264",
 ) -> DatasetDir:
     """Write ``num_episodes`` synthetic episodes (``make_synthetic_episode`` with seeds ``seed + n``),
-    each with its own video ``videos/vid{n}.mp4``, and build the frame index."""
+    each with its own video ``videos/vid{n}.mp4`` (named by ``video_pattern``, encoded with the FFmpeg
+    encoder ``codec``), and build the frame index."""
     root = Path(root)
-    dataset = DatasetDir.create(
-        root, DatasetInfo(name=name, videos=VideoSource("videos", "{video_name}.mp4"))
-    )
+    dataset = DatasetDir.create(root, DatasetInfo(name=name, videos=VideoSource("videos", video_pattern)))
     (root / "videos").mkdir(exist_ok=True)
     h, w = image_size
     for n in range(num_episodes):
@@ -46,7 +47,9 @@ def make_video_dataset(
             video_name=f"vid{n}"
         )
         count = int(episode.video_decode_frame.max()) + 1
-        write_video(root / "videos" / f"vid{n}.mp4", [_frame(k, h, w) for k in range(count)], fps=fps)
+        frames = [_frame(k, h, w) for k in range(count)]
+        path = root / "videos" / video_pattern.format(video_name=f"vid{n}")
+        write_video(path, frames, fps=fps, codec=codec)
         dataset.write_episode(episode, n)
     build_frame_index(root)
     return dataset

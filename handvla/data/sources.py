@@ -5,10 +5,11 @@
 * a handvla dataset directory (``dataset.json`` + ``episodic_annotations/``; videos as its
   ``dataset.json`` says);
 * an official VITRA-1M root (``Annotation/{name}/episodic_annotations`` for every dataset, videos in
-  ``Video/{Prefix}_root/`` named by the official rules of the episode-name prefix);
+  the video folder of the dataset's official name, ``Video/{Ego4D_root, ...}``, named by the official
+  rules of the episode-name prefix);
 * one official dataset folder (``episodic_annotations/`` without ``dataset.json``), or a plain
   directory of episode files (e.g. the official example next to its clip); their videos are looked
-  up beside the episodes, in ``videos/``, or in ``../../Video/{Prefix}_root``.
+  up beside the episodes, in ``videos/``, or in the official video folder of the folder's name.
 
 The frame index is read from ``episode_frame_index.npz`` when present and built in memory otherwise.
 """
@@ -29,8 +30,9 @@ from handvla.episodes.dataset_dir import (
 from handvla.episodes.frame_index import FrameIndex, frame_index_from_episodes, read_frame_index
 from handvla.episodes.npy_io import read_episode
 from handvla.episodes.records import Episode
+from handvla.official_layout import OFFICIAL_DATASET_VIDEO_DIRS
 from handvla.video.errors import VideoError
-from handvla.video.naming import OFFICIAL_VIDEO_RULES, dataset_prefix, resolve_video_frame
+from handvla.video.naming import dataset_prefix, resolve_video_frame
 
 
 class SourceError(ValueError):
@@ -109,12 +111,11 @@ def _files(directory: Path) -> dict[str, Path]:
     return {p.stem: p for p in sorted(directory.glob("*.npy")) if not p.name.startswith(".")}
 
 
-def _official_video_roots(annotation_dir: Path, files: dict[str, Path]) -> list[Path]:
+def _official_video_roots(annotation_dir: Path) -> list[Path]:
     roots = [annotation_dir, annotation_dir / "videos"]
-    video_dir = annotation_dir.parent.parent / "Video"
-    for prefix in sorted({dataset_prefix(stem) for stem in files}):
-        if prefix in OFFICIAL_VIDEO_RULES:
-            roots.append(video_dir / f"{prefix}_root")
+    folder = OFFICIAL_DATASET_VIDEO_DIRS.get(annotation_dir.name)
+    if folder is not None:
+        roots.append(annotation_dir.parent.parent / "Video" / folder)
     return roots
 
 
@@ -158,7 +159,7 @@ def open_sources(path: str | Path, clip_len: int | None = None) -> list[EpisodeS
             root=path,
             files=files,
             index=_index(path, files),
-            video_roots=_official_video_roots(path, files),
+            video_roots=_official_video_roots(path),
             clip_len=clip_len,
         )
     ]

@@ -6,6 +6,9 @@ the first ``_``) selects the video file name:
 * ``Ego4D`` → ``{video_name}.mp4``, ``EgoExo4D`` → ``{video_name}.mp4``,
 * ``epic`` → ``{video_name}.MP4``, ``somethingsomethingv2`` → ``{video_name}.webm``.
 
+The folder the video file is looked up in is not chosen by the prefix but by the dataset name
+(`handvla.official_layout.OFFICIAL_DATASET_VIDEO_DIRS`).
+
 With ``clip_len`` set (videos split into parts of at most ``clip_len`` frames) every dataset uses
 ``{video_name}_part{k}.mp4`` with ``k = frame // clip_len + 1``, and the frame to decode in that file
 is ``frame % clip_len``.

@@ -1,0 +1,19 @@
+"""Names of the official VITRA-1M root layout that the official loader hard-codes, in one place (a
+module without imports, so the CLI can offer them without loading the video stack).
+
+``ROOT/Annotation/{name}/`` holds a dataset's episodes and frame index, ``ROOT/Annotation/statistics/``
+its statistics file, and ``ROOT/Video/{folder}/`` its videos, for exactly these names.
+"""
+
+OFFICIAL_DATASET_VIDEO_DIRS: dict[str, str] = {
+    "ego4d_cooking_and_cleaning": "Ego4D_root",
+    "egoexo4d": "EgoExo4D_root",
+    "epic": "Epic-Kitchen_root",
+    "ssv2": "Somethingsomething-v2_root",
+    "ego4d_other": "Ego4D_root",
+}
+"""The official dataset names (folders under ``Annotation/``) → their video folder under ``Video/``:
+the official loader knows these five names only and takes the videos of each from its folder."""
+
+DEFAULT_OFFICIAL_NAME = "ego4d_other"
+"""The name `handvla episodes export-official` writes a dataset as unless told otherwise."""
