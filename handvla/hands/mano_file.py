@@ -32,6 +32,7 @@ from handvla.hands.mano_pickle import (
 )
 
 MANO_DOWNLOAD_URL = "https://mano.is.tue.mpg.de"
+MANO_ENV = "HANDVLA_MANO"  # environment variable naming the user's MANO file or directory (all commands)
 NUM_VERTICES = 778
 NUM_FACES = 1538
 NUM_BETAS = 10

@@ -30,6 +30,7 @@ from PIL import Image
 from handvla.actions.instruction import IDLE, is_idle, parse_instruction
 from handvla.actions.layout import SIDES
 from handvla.geometry import intrinsics_from_fov, matrix_to_euler_xyz
+from handvla.hands.mano_file import MANO_ENV
 from handvla.inference.predictor import (
     HumanPrediction,
     InputError,
@@ -50,7 +51,6 @@ from handvla.inference.state_file import (
 if TYPE_CHECKING:
     from handvla.viz.trajectories import KeypointModel
 
-MANO_ENV = "HANDVLA_MANO"
 RENDER_SHORT_SIDE = 448
 Hands = Literal["auto", "left", "right", "both"]
 
