@@ -8,6 +8,7 @@ from handvla.cli import episodes, model, stats
 from handvla.cli.analyze import analyze
 from handvla.cli.caption import caption
 from handvla.cli.evaluate import bench_app, eval_app
+from handvla.cli.execute import execute
 from handvla.cli.hands import hands
 from handvla.cli.motion import motion
 from handvla.cli.predict import predict
@@ -26,6 +27,7 @@ app.add_typer(eval_app, name="eval")
 app.add_typer(bench_app, name="bench")
 app.command("predict")(predict)
 app.command("serve")(serve)
+app.command("execute")(execute)
 app.command("motion")(motion)
 app.command("hands")(hands)
 app.command("process")(process)

@@ -14,19 +14,34 @@ Temporal ensembling (ACT-style): at step ``t`` every stored chunk that covers ``
 ``exp(-decay * i)``, ``i = 0`` for the oldest; positions and joints are averaged, rotations by the
 chordal mean (the weighted sum projected back onto SO(3)). ``decay = 0`` is a plain average; with
 ``ensemble=False`` the newest chunk alone is executed (open-loop chunking as openpi's broker).
+
+`RemotePolicy` is a policy server (`handvla serve`) as the executor's policy; ``handvla execute`` runs
+the loop against one through a driver named on its command line (`handvla.inference.sim_driver` is a
+simulated hand to try it with).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from handvla.actions.embodiments import WRIST_DIMS, XHAND, Embodiment
+from handvla.actions.embodiments import WRIST_DIMS, XHAND, Embodiment, JointMapping
 from handvla.actions.layout import HAND_DIM, HUMAN_ACTION_DIM, SIDES
 from handvla.actions.trajectory import integrate_chunks, integrate_hand
+
+if TYPE_CHECKING:
+    from handvla.inference.client import PolicyClient
+
+#: The human hand itself as an embodiment: every finger dim drives itself, so a driver of this
+#: embodiment gets all 45 finger Euler angles (radians, MANO joint order) as its joint targets.
+HUMAN_HAND = Embodiment(
+    name="human",
+    hand_dim=HAND_DIM,
+    joints=tuple(JointMapping(d, d, 1.0) for d in range(WRIST_DIMS, HAND_DIM)),
+)
 
 
 @dataclass(frozen=True)
@@ -47,7 +62,13 @@ class RobotCommand:
 
 @runtime_checkable
 class RobotDriver(Protocol):
-    """What the executor needs from a robot."""
+    """What the executor needs from a robot.
+
+    Optional attributes, read by ``handvla execute`` when a driver has them: ``embodiment`` (the
+    `Embodiment` its commands' joints are in; XHand when absent, `HUMAN_HAND` for human finger
+    angles), ``T_base_cam`` (``(4, 4)`` camera-to-base transform; identity when absent) and
+    ``close()`` (called once when the run ends, also after an error).
+    """
 
     def observe(self) -> dict[str, Any]:
         """The current observation for the policy (``image``, ``instruction``, ``state``, masks, ``fov``)."""
@@ -247,3 +268,23 @@ class ChunkExecutor:
 
     def run(self, steps: int) -> list[RobotCommand]:
         return [self.tick() for _ in range(steps)]
+
+
+class RemotePolicy:
+    """A policy server as the executor's ``policy``: each observation goes to ``client`` with only
+    the keys the server's metadata lists (drivers may return more), and, when ``seed`` is given, with
+    seed ``seed + k`` for the ``k``-th request (reproducible runs); returns the reply's ``actions``.
+    ``requests`` counts the requests sent."""
+
+    def __init__(self, client: PolicyClient, seed: int | None = None):
+        self.client = client
+        self.keys = frozenset(client.get_server_metadata().get("observation", ()))
+        self.seed = seed
+        self.requests = 0
+
+    def __call__(self, observation: dict[str, Any]) -> np.ndarray:
+        request = {k: v for k, v in observation.items() if k in self.keys}
+        if self.seed is not None and "seed" in self.keys:
+            request["seed"] = self.seed + self.requests
+        self.requests += 1
+        return np.asarray(self.client.infer(request)["actions"])

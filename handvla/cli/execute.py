@@ -1,0 +1,168 @@
+"""`handvla execute`: the robot loop against a policy server (`handvla.inference.execution`).
+
+The driver is a class named ``MODULE:CLASS`` (importable, e.g. ``handvla.inference.sim_driver:SimulatedHand``)
+built with the keyword arguments given as repeated ``--driver-arg KEY=VALUE``; a value is read as JSON
+when it parses (``3``, ``0.5``, ``true``, ``"text"``, ``[1, 2]``), else as the plain string, so
+``--driver-arg log=run.npz --driver-arg gain=0.5`` passes ``log="run.npz", gain=0.5``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+from pathlib import Path
+from typing import Annotated, Any
+from urllib.parse import urlsplit
+
+import typer
+
+from handvla.cli.common import clean_errors, secret_option
+from handvla.cli.serve import TOKEN_ENV
+
+
+def parse_server(url: str) -> tuple[str, int]:
+    """``ws://HOST:PORT`` -> ``(host, port)``; `ValueError` naming the problem otherwise."""
+    parts = urlsplit(url)
+    if parts.scheme != "ws" or not parts.hostname or parts.path not in ("", "/") or parts.query:
+        raise ValueError(f"--server {url!r}: expected ws://HOST:PORT")
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if port is None:
+        raise ValueError(f"--server {url!r}: expected ws://HOST:PORT with a port number")
+    return parts.hostname, port
+
+
+def parse_driver_args(items: list[str]) -> dict[str, Any]:
+    """``["key=value", ...]`` -> keyword arguments (values JSON when they parse, else strings)."""
+    kwargs: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key.isidentifier():
+            raise ValueError(f"--driver-arg {item!r}: expected KEY=VALUE with KEY a Python identifier")
+        if key in kwargs:
+            raise ValueError(f"--driver-arg {key} given twice")
+        try:
+            kwargs[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            kwargs[key] = raw
+    return kwargs
+
+
+def load_driver(spec: str, kwargs: dict[str, Any]) -> Any:
+    """Import ``MODULE:CLASS`` and build it with ``kwargs``; `ValueError` naming what failed."""
+    from handvla.inference.execution import RobotDriver
+
+    module_name, sep, class_name = spec.partition(":")
+    if not sep or not module_name or not class_name:
+        raise ValueError(f"--driver {spec!r}: expected MODULE:CLASS")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ValueError(f"--driver {spec!r}: cannot import {module_name} ({exc})") from None
+    cls = getattr(module, class_name, None)
+    if not callable(cls):
+        raise ValueError(f"--driver {spec!r}: {module_name} has no class {class_name}")
+    try:
+        driver = cls(**kwargs)
+    except TypeError as exc:
+        raise ValueError(f"--driver {spec!r}: cannot build it with {sorted(kwargs)} ({exc})") from None
+    if not isinstance(driver, RobotDriver):
+        raise ValueError(f"--driver {spec!r}: not a RobotDriver (needs observe() and send(command))")
+    return driver
+
+
+def execute(
+    server: Annotated[str, typer.Option(help="The policy server, ws://HOST:PORT (handvla serve).")],
+    driver: Annotated[
+        str,
+        typer.Option(
+            help="The robot driver class, MODULE:CLASS (e.g. handvla.inference.sim_driver:SimulatedHand)."
+        ),
+    ],
+    driver_arg: Annotated[
+        list[str] | None,
+        typer.Option(help="KEY=VALUE keyword argument of the driver (repeatable; VALUE as JSON, else text)."),
+    ] = None,
+    token: Annotated[
+        str | None,
+        typer.Option(
+            help=f"The server's token. Visible to all users in the process list: prefer ${TOKEN_ENV} or "
+            f"--token-file. Default: ${TOKEN_ENV} if set, else none."
+        ),
+    ] = None,
+    token_file: Annotated[Path | None, typer.Option(help="A file holding the token.")] = None,
+    steps: Annotated[int, typer.Option(help="Control steps to run.")] = 60,
+    execute_steps: Annotated[
+        int, typer.Option("--execute", help="Steps of each 16-step chunk executed before asking again.")
+    ] = 6,
+    ensemble: Annotated[
+        bool,
+        typer.Option(
+            "--ensemble",
+            help="Temporal ensembling: every stored chunk covering a step votes with weight exp(-decay * i), "
+            "i = 0 for the oldest (default: the newest chunk alone).",
+        ),
+    ] = False,
+    decay: Annotated[
+        float, typer.Option(help="With --ensemble: the weights' decay (0: plain average).")
+    ] = 0.01,
+    seed: Annotated[
+        int | None, typer.Option(help="Sampling seed of the first request (seed + k for the k-th).")
+    ] = None,
+    timeout: Annotated[
+        float, typer.Option(help="Seconds to wait for the server (connect, each reply).")
+    ] = 60.0,
+) -> None:
+    """Run the chunk executor against a policy server through a robot driver."""
+    from websockets.exceptions import ConnectionClosed
+
+    from handvla.actions.embodiments import XHAND
+    from handvla.actions.layout import CHUNK
+    from handvla.inference.client import PolicyClient, PolicyServerError
+    from handvla.inference.execution import ChunkExecutor, RemotePolicy
+
+    with clean_errors():
+        if steps < 1:
+            raise ValueError(f"--steps must be at least 1, got {steps}")
+        if not 1 <= execute_steps <= CHUNK:
+            raise ValueError(f"--execute must be within 1..{CHUNK}, got {execute_steps}")
+        if decay < 0:
+            raise ValueError(f"--decay must be >= 0, got {decay}")
+        host, port = parse_server(server)
+        secret = secret_option(token, token_file, "token") or os.environ.get(TOKEN_ENV) or None
+        robot = load_driver(driver, parse_driver_args(driver_arg or []))
+        try:
+            try:
+                client = PolicyClient(host, port, api_key=secret, timeout=timeout)
+            except (OSError, TimeoutError) as exc:
+                raise OSError(f"--server {server}: cannot connect ({exc})") from None
+            except Exception as exc:  # websockets' handshake errors (401, 503, ...)
+                raise ValueError(f"--server {server}: refused the connection ({exc})") from None
+            with client:
+                executor = ChunkExecutor(
+                    RemotePolicy(client, seed),
+                    robot,
+                    T_base_cam=getattr(robot, "T_base_cam", None),
+                    embodiment=getattr(robot, "embodiment", XHAND),
+                    execute_steps=execute_steps,
+                    chunk_size=CHUNK,
+                    ensemble=ensemble,
+                    decay=decay,
+                )
+                try:
+                    executor.run(steps)
+                except PolicyServerError as exc:
+                    raise ValueError(f"step {executor.step}: {exc}") from None
+                except TimeoutError:
+                    raise OSError(f"step {executor.step}: no reply from {server} in {timeout:g} s") from None
+                except ConnectionClosed as exc:
+                    raise OSError(f"step {executor.step}: {server} closed the connection ({exc})") from None
+        finally:
+            close = getattr(robot, "close", None)
+            if callable(close):
+                close()
+    typer.echo(f"ran {executor.step} steps, {executor.queries} policy requests ({driver})")
