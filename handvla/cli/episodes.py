@@ -203,3 +203,28 @@ def episodes_export_official(
         f"wrote {result.annotation}, {result.statistics} and {result.linked + result.remuxed} videos under "
         f"{result.video_dir} ({result.linked} linked, {result.remuxed} re-muxed)"
     )
+
+
+@app.command("export-lerobot")
+def episodes_export_lerobot(
+    dataset_dir: Annotated[
+        Path, typer.Argument(help="A dataset directory (or a folder of episodes with their videos).")
+    ],
+    out: Annotated[Path, typer.Argument(help="The LeRobot v3.0 dataset directory to write (new or empty).")],
+    fps: Annotated[
+        int | None, typer.Option(min=1, help="Frame rate of the export (default: the first video's).")
+    ] = None,
+    repo_id: Annotated[
+        str | None, typer.Option(help="Hub repo id recorded in meta/handvla.json (default handvla/NAME).")
+    ] = None,
+) -> None:
+    """Write every episode (pending and N/A ones too) as a LeRobot v3.0 dataset: video frames, the 122-d
+    state, the 102-d step action, their masks, the FoV, the instruction as the task, caption_status."""
+    from handvla.data.lerobot.export import export_lerobot
+
+    with clean_errors():
+        result = export_lerobot(dataset_dir, out, fps=fps, repo_id=repo_id)
+    statuses = ", ".join(f"{n} {s}" for s, n in sorted(result.caption_status.items()))
+    typer.echo(
+        f"{result.out}: {result.episodes} episodes ({statuses}), {result.frames} frames, {result.tasks} tasks"
+    )

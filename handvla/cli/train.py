@@ -25,10 +25,18 @@ def train_command(
         list[str] | None,
         typer.Option(
             help="DIR[:WEIGHT]: a dataset directory, an official VITRA-1M root or a folder of *.h5 "
-            "teleoperation episodes; repeat for a mixture."
+            "teleoperation episodes; lerobot:DIR[:WEIGHT]: a LeRobot v3.0 robot dataset (with "
+            "--lerobot-mapping); repeat for a mixture."
         ),
     ] = None,
     out: Annotated[Path | None, typer.Option(help="The run directory.")] = None,
+    lerobot_mapping: Annotated[
+        Path | None,
+        typer.Option(
+            help="Embodiment mapping file of lerobot: datasets (columns, units, camera, FoV); the same as "
+            "the override data.lerobot_mapping=FILE."
+        ),
+    ] = None,
     init: Annotated[
         str | None, typer.Option(help="Start from this model directory (ours, or an official release).")
     ] = None,
@@ -45,6 +53,8 @@ def train_command(
         typer.echo("error: --out RUN_DIR is required", err=True)
         raise typer.Exit(EXIT_ERROR)
     overrides = list(overrides or [])
+    if lerobot_mapping is not None:
+        overrides.append(f"data.lerobot_mapping={lerobot_mapping}")
     with clean_errors():
         cfg = load_config(config, overrides) if config is not None else None
         if cfg is None and not resume:

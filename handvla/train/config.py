@@ -62,7 +62,9 @@ class DataSection:
     per rank compute them (``None``: the CPUs of this process divided by the ranks of the node).
     ``val_fraction`` of each dataset's episodes (rounded down) go to validation.
     ``data_fraction`` < 1 trains on a nested seeded subset of the remaining episodes (data scaling).
-    ``embodiment``: the robot hand of teleoperation data (directories of ``*.h5``).
+    ``embodiment``: the robot hand of teleoperation data (directories of ``*.h5``, LeRobot datasets).
+    ``lerobot_mapping``: the embodiment mapping file of ``--data lerobot:DIR`` datasets (which columns
+    are the embodiment's fields, units, camera, FoV; `handvla.data.lerobot.robot`).
     """
 
     augment: bool = True
@@ -76,6 +78,7 @@ class DataSection:
     data_fraction: float = 1.0
     split_seed: int = 0
     embodiment: str = "xhand"
+    lerobot_mapping: str | None = None
     num_workers: int = 8
     prefetch_factor: int | None = None
     clip_len: int | None = None

@@ -3,7 +3,9 @@ statistics, and the rank-independent micro-batch schedule.
 
 Human sources are whatever `open_sources` accepts (dataset directories, official VITRA-1M roots, a
 plain folder of episodes with their videos); a directory of teleoperation episodes (``*.h5``, their
-videos beside them) is a robot source, mapped through the configured embodiment.
+videos beside them) is a robot source, mapped through the configured embodiment, and so is a LeRobot
+v3.0 dataset given as ``lerobot:DIR[:WEIGHT]``, read through the embodiment mapping file
+``data.lerobot_mapping`` (`handvla.data.lerobot.robot`).
 
 Micro-batches: one `WeightedMixtureSampler` (``num_replicas=1``, ``batch_size`` = the per-device
 micro batch) cuts every epoch into micro-batches; optimiser step ``s`` consumes micro-batches
@@ -30,6 +32,7 @@ from handvla.actions.embodiments import load_embodiment
 from handvla.actions.normalization import Statistics, combine_statistics
 from handvla.data.augment import AugmentConfig
 from handvla.data.datasets import HumanFrameDataset, RobotFrameDataset
+from handvla.data.lerobot.robot import LEROBOT_PREFIX, LeRobotFrameDataset, LeRobotRobotData
 from handvla.data.mixture import WeightedMixtureSampler, mixture_weights
 from handvla.data.sources import EpisodeSource, SourceError, open_sources
 from handvla.data.statistics import Gather, accumulate, finish_robot, robot_tasks, source_statistics
@@ -45,27 +48,35 @@ class DataError(ValueError):
 
 @dataclass
 class DataSpec:
+    """One ``--data`` argument: ``format`` ``"auto"`` (the layout is recognised) or ``"lerobot"``."""
+
     path: Path
     weight: float | None = None
+    format: str = "auto"
 
 
 def parse_data_arg(text: str) -> DataSpec:
-    """``"DIR"`` or ``"DIR:WEIGHT"`` (the part after the last colon must be a number)."""
+    """``"DIR"``, ``"DIR:WEIGHT"`` (the part after the last colon must be a number), or either after
+    ``"lerobot:"`` (a LeRobot v3.0 dataset)."""
+    fmt = "auto"
+    if text.startswith(LEROBOT_PREFIX):
+        fmt, text = "lerobot", text[len(LEROBOT_PREFIX) :]
     head, sep, tail = text.rpartition(":")
     if sep and head:
         try:
             weight = float(tail)
         except ValueError:
-            return DataSpec(Path(text))
+            return DataSpec(Path(text), format=fmt)
         if weight < 0:
             raise DataError(f"{text}: negative mixture weight")
-        return DataSpec(Path(head), weight)
-    return DataSpec(Path(text))
+        return DataSpec(Path(head), weight, fmt)
+    return DataSpec(Path(text), format=fmt)
 
 
 @dataclass
 class TrainSource:
-    """One dataset of the mixture: human (``source``) or robot (``robot_files``, by episode id)."""
+    """One dataset of the mixture: human (``source``) or robot (``robot_files`` by episode id, or a
+    LeRobot dataset ``lerobot``)."""
 
     name: str
     kind: str
@@ -73,9 +84,12 @@ class TrainSource:
     root: Path
     source: EpisodeSource | None = None
     robot_files: dict[str, Path] = field(default_factory=dict)
+    lerobot: LeRobotRobotData | None = None
 
     @property
     def episode_ids(self) -> list[str]:
+        if self.lerobot is not None:
+            return list(self.lerobot.episode_ids)
         if self.kind == "robot":
             return sorted(self.robot_files)
         return sorted(str(e) for e in self.source.index.index_to_episode_id)
@@ -95,7 +109,10 @@ def discover_sources(specs: Sequence[DataSpec], data: DataSection) -> list[Train
         if not spec.path.is_dir():
             raise DataError(f"{spec.path}: not a directory")
         robot = _robot_files(spec.path)
-        if robot and not any(spec.path.glob("*.npy")):
+        if spec.format == "lerobot":
+            lerobot = LeRobotRobotData(spec.path, data.lerobot_mapping, load_embodiment(data.embodiment))
+            found = [TrainSource(lerobot.name, "robot", 1.0, spec.path, lerobot=lerobot)]
+        elif robot and not any(spec.path.glob("*.npy")):
             found = [TrainSource(spec.path.name, "robot", 1.0, spec.path, robot_files=robot)]
         else:
             try:
@@ -225,7 +242,11 @@ def compute_statistics(
     stats, sizes = [], []
     for src in sources:
         val = set(split.get(src.name, ()))
-        if src.kind == "robot":
+        if src.lerobot is not None:
+            robot_stats, samples = src.lerobot.statistics(val)
+            stats.append(robot_stats)
+            sizes.append(samples)
+        elif src.kind == "robot":
             tasks = robot_tasks(_robot_train_files(src, val))
             acc, samples = accumulate(
                 tasks, "robot", seed, workers, rank, world_size, gather, desc=f"statistics {src.name}"
@@ -302,7 +323,12 @@ def build_datasets(
     out = []
     for src in sources:
         val = set(split.get(src.name, ()))
-        if src.kind == "robot":
+        if src.lerobot is not None:
+            ids = [e for e in src.episode_ids if e not in val]
+            if not ids:
+                raise DataError(f"{src.root}: no training episodes left after the validation split")
+            ds = LeRobotFrameDataset(src.lerobot, ids, statistics, load_images=load_images, name=src.name)
+        elif src.kind == "robot":
             files = _robot_train_files(src, val)
             if not files:
                 raise DataError(f"{src.root}: no training episodes left after the validation split")

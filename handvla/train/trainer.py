@@ -323,7 +323,7 @@ def _resolve_run(
             raw = _merge(raw, parse_override(text))
         config = config_from_dict(raw)
     if not data:
-        data = [DataSpec(Path(d["path"]), d["weight"]) for d in run.get("data", [])]
+        data = [DataSpec(Path(d["path"]), d["weight"], d.get("format", "auto")) for d in run.get("data", [])]
     return config, data, init or run.get("init"), latest
 
 
@@ -403,7 +403,7 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
     if env.is_main:
         record = config.to_dict()
         record["run"] = {
-            "data": [{"path": str(d.path.resolve()), "weight": d.weight} for d in data],
+            "data": [{"path": str(d.path.resolve()), "weight": d.weight, "format": d.format} for d in data],
             "init": config.model.init,
             "world_size": env.world_size,
             "accumulation": accumulation,

@@ -232,3 +232,20 @@ def test_reader_refuses_other_versions_and_missing_columns(dataset, tmp_path):
         LeRobotFormatError, match=r"episodes/chunk-000/file-000\.parquet: missing columns \['length'\]"
     ):
         LeRobotReader(out)
+
+
+def test_export_command(dataset, tmp_path):
+    from typer.testing import CliRunner
+
+    from handvla.cli import app
+
+    root, episodes = dataset
+    runner = CliRunner()
+    result = runner.invoke(
+        app, ["episodes", "export-lerobot", str(root), str(tmp_path / "out"), "--fps", "10"]
+    )
+    assert result.exit_code == 0, result.output
+    total = sum(e.num_frames for e in episodes)
+    assert f"4 episodes (2 captioned, 1 na, 1 pending), {total} frames" in result.output
+    again = runner.invoke(app, ["episodes", "export-lerobot", str(root), str(tmp_path / "out")])
+    assert again.exit_code == 2 and "exists and is not an empty directory" in again.output

@@ -82,11 +82,13 @@ def arrow_type(feature: dict[str, Any]) -> pa.DataType:
 
 
 def feature_column(values: np.ndarray | list[str], feature: dict[str, Any]) -> pa.Array:
-    """``values`` ``(n,)`` or ``(n, d)`` as the column of ``feature``."""
+    """``values`` ``(n,)`` (or ``(n, 1)``) or ``(n, d)`` as the column of ``feature``."""
     typ = arrow_type(feature)
     if pa.types.is_fixed_size_list(typ):
         flat = np.ascontiguousarray(values).reshape(-1)
         return pa.FixedSizeListArray.from_arrays(pa.array(flat, type=typ.value_type), typ.list_size)
+    if isinstance(values, np.ndarray):
+        values = values.reshape(len(values))  # a shape-[1] feature given as (n, 1)
     return pa.array(values, type=typ)
 
 

@@ -1,0 +1,447 @@
+"""LeRobot v3.0 robot datasets as fine-tuning data (``handvla train --data lerobot:DIR[:W]``).
+
+An embodiment mapping file (YAML or JSON) says which columns of the dataset are the fields of the
+run's embodiment (``data.embodiment``: per hand end-effector translation, rotation and ``hand_dim - 6``
+joints), in which units, which camera is the observation, and the camera's FoV or intrinsics::
+
+    camera: observation.images.front       # a video feature of meta/info.json
+    fov: [1.20, 0.90]                      # rad (horizontal, vertical); or
+    # intrinsics: [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]   # px of the video's frames
+    hands:                                 # a side left out has no hand (always masked)
+      right:
+        translation: observation.state[0:3]         # COLUMN, COLUMN[a:b], COLUMN[i, j, ...] or
+        translation_unit: m                         #   COLUMN[name, ...] (the feature's names); m|cm|mm
+        rotation: observation.state[3:6]
+        rotation_format: axis_angle                 # axis_angle | euler_xyz | quat_xyzw | quat_wxyz
+        rotation_unit: rad                          # rad | deg (axis_angle, euler_xyz)
+        joint_state: observation.state[6:18]        # measured joints
+        joint_action: action[6:18]                  # commanded joints
+        joint_unit: rad                             # rad | deg
+        camera_to_base: [[...4x4...]]               # optional: the pose is in an arm base, and this is
+                                                    #   T_base<-camera (default: the pose is in the camera)
+        valid: observation.right_valid              # optional bool column (default: every frame)
+
+Each LeRobot episode becomes a `TeleEpisode` (the end-effector pose in the camera, measured and
+commanded joints in rad, the validity), so its samples, statistics and embodiment mapping are
+exactly those of TeleData (`handvla.data.robot_sample`); the instruction of a sample is the task of
+its observation frame. Frame ``k`` of an episode is the video frame at ``from_timestamp +
+timestamp_k`` of its file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from torch.utils.data import Dataset
+
+from handvla.actions.embodiments import Embodiment
+from handvla.actions.layout import SIDES, XHAND_HAND_DIM
+from handvla.actions.normalization import Statistics, StatisticsAccumulator
+from handvla.data.lerobot.layout import LeRobotFormatError
+from handvla.data.lerobot.reader import LeRobotReader
+from handvla.data.records import Sample
+from handvla.data.robot_sample import XHAND_JOINTS, RobotHandTrack, TeleEpisode, robot_sample
+from handvla.data.statistics import finish_robot, tele_episode_sums
+from handvla.data.transforms import default_stack
+from handvla.geometry import (
+    axis_angle_to_matrix,
+    euler_xyz_to_matrix,
+    intrinsics_from_fov,
+    invert_se3,
+    make_se3,
+    quat_xyzw_to_matrix,
+)
+from handvla.json_io import JSONFileError, parse_json
+from handvla.video.reader import VideoReader
+
+LEROBOT_PREFIX = "lerobot:"
+TRANSLATION_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+ANGLE_UNITS = {"rad": 1.0, "deg": np.pi / 180.0}
+ROTATION_FORMATS = {"axis_angle": 3, "euler_xyz": 3, "quat_xyzw": 4, "quat_wxyz": 4}
+HAND_KEYS = {
+    "translation", "translation_unit", "rotation", "rotation_format", "rotation_unit", "joint_state",
+    "joint_action", "joint_unit", "camera_to_base", "valid",
+}  # fmt: skip
+_SPEC = re.compile(r"^\s*(?P<column>[^\[\]]+?)\s*(\[(?P<select>[^\[\]]*)\])?\s*$")
+
+
+class MappingError(ValueError):
+    """An embodiment mapping file that is malformed or names columns the dataset lacks."""
+
+
+@dataclass(frozen=True)
+class ColumnSpec:
+    """Dims ``indices`` of column ``column`` (all of them when ``indices`` is None)."""
+
+    column: str
+    indices: tuple[int, ...] | None = None
+
+    def take(self, values: np.ndarray) -> np.ndarray:
+        values = values[:, None] if values.ndim == 1 else values
+        return values if self.indices is None else values[:, list(self.indices)]
+
+
+@dataclass(frozen=True)
+class HandMapping:
+    """Where one hand's fields are, and their units (see the module docstring)."""
+
+    translation: ColumnSpec
+    rotation: ColumnSpec
+    joint_state: ColumnSpec
+    joint_action: ColumnSpec
+    translation_scale: float = 1.0
+    rotation_format: str = "axis_angle"
+    rotation_scale: float = 1.0
+    joint_scale: float = 1.0
+    camera_to_base: np.ndarray = field(default_factory=lambda: np.eye(4))
+    valid: ColumnSpec | None = None
+
+    def columns(self) -> list[str]:
+        specs = [self.translation, self.rotation, self.joint_state, self.joint_action, self.valid]
+        return [s.column for s in specs if s is not None]
+
+
+@dataclass(frozen=True)
+class EmbodimentMapping:
+    """A parsed mapping file: the camera key, the intrinsics source and the hands present."""
+
+    path: Path
+    camera: str
+    hands: dict[str, HandMapping]
+    fov: tuple[float, float] | None = None
+    intrinsics: np.ndarray | None = None
+
+    def columns(self) -> list[str]:
+        return list(dict.fromkeys(c for hand in self.hands.values() for c in hand.columns()))
+
+
+def _load_raw(path: Path) -> Any:
+    if not path.is_file():
+        raise MappingError(f"{path}: no such embodiment mapping file")
+    data = path.read_bytes()
+    try:
+        if path.suffix.lower() == ".json":
+            return parse_json(data, path)
+        return yaml.safe_load(data)
+    except JSONFileError as exc:
+        raise MappingError(str(exc)) from None
+    except (yaml.YAMLError, RecursionError) as exc:
+        raise MappingError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
+
+
+def _names(feature: dict[str, Any]) -> list[str] | None:
+    names = feature.get("names")
+    if isinstance(names, dict) and len(names) == 1:
+        names = next(iter(names.values()))
+    return [str(n) for n in names] if isinstance(names, list) else None
+
+
+def parse_column(text: Any, features: dict[str, dict[str, Any]], where: str) -> ColumnSpec:
+    """``"COLUMN"``, ``"COLUMN[a:b]"``, ``"COLUMN[i, j]"`` or ``"COLUMN[name, ...]"`` checked against
+    the dataset's ``features``; an unknown column or name lists the available ones."""
+    match = _SPEC.match(text) if isinstance(text, str) else None
+    if match is None:
+        raise MappingError(f"{where}: expected 'COLUMN' or 'COLUMN[...]', got {text!r}")
+    column = match["column"]
+    columns = [k for k, f in features.items() if f.get("dtype") not in ("video", "image", "string")]
+    if column not in columns:
+        raise MappingError(f"{where}: unknown column {column!r}; available columns: {', '.join(columns)}")
+    width = int(np.prod(features[column]["shape"]))
+    select = match["select"]
+    if select is None:
+        return ColumnSpec(column)
+    items = [s.strip() for s in select.split(",") if s.strip()]
+    if len(items) == 1 and ":" in items[0]:
+        lo, _, hi = items[0].partition(":")
+        try:
+            indices = tuple(range(width))[
+                slice(int(lo) if lo.strip() else None, int(hi) if hi.strip() else None)
+            ]
+        except ValueError:
+            raise MappingError(f"{where}: bad slice [{select}]") from None
+    elif items and all(re.fullmatch(r"-?\d+", s) for s in items):
+        indices = tuple(int(s) for s in items)
+        bad = [i for i in indices if not 0 <= i < width]
+        if bad:
+            raise MappingError(f"{where}: indices {bad} outside column {column!r} (0..{width - 1})")
+    else:
+        names = _names(features[column]) or []
+        unknown = [s for s in items if s not in names]
+        if unknown:
+            available = ", ".join(names) if names else "(the column has no names; use indices)"
+            raise MappingError(
+                f"{where}: unknown names {unknown} of column {column!r}; available: {available}"
+            )
+        indices = tuple(names.index(s) for s in items)
+    if not indices:
+        raise MappingError(f"{where}: [{select}] selects nothing of column {column!r} ({width} dims)")
+    return ColumnSpec(column, indices)
+
+
+def _width(spec: ColumnSpec, features: dict[str, dict[str, Any]]) -> int:
+    return len(spec.indices) if spec.indices is not None else int(np.prod(features[spec.column]["shape"]))
+
+
+def _unit(raw: dict[str, Any], key: str, table: dict[str, float], default: str, where: str) -> float:
+    value = raw.get(key, default)
+    if value not in table:
+        raise MappingError(f"{where}.{key}: {value!r} is not one of {list(table)}")
+    return table[value]
+
+
+def _hand(raw: Any, features: dict, joints: int, where: str) -> HandMapping:
+    if not isinstance(raw, dict):
+        raise MappingError(f"{where}: expected a mapping of the hand's fields")
+    unknown = sorted(set(raw) - HAND_KEYS)
+    if unknown:
+        raise MappingError(f"{where}: unknown keys {unknown}; known: {sorted(HAND_KEYS)}")
+    missing = [k for k in ("translation", "rotation", "joint_state", "joint_action") if k not in raw]
+    if missing:
+        raise MappingError(f"{where}: missing {missing}")
+    specs = {
+        k: parse_column(raw[k], features, f"{where}.{k}")
+        for k in ("translation", "rotation", "joint_state", "joint_action")
+    }
+    fmt = raw.get("rotation_format", "axis_angle")
+    if fmt not in ROTATION_FORMATS:
+        raise MappingError(f"{where}.rotation_format: {fmt!r} is not one of {list(ROTATION_FORMATS)}")
+    expected = {
+        "translation": 3,
+        "rotation": ROTATION_FORMATS[fmt],
+        "joint_state": joints,
+        "joint_action": joints,
+    }
+    for key, n in expected.items():
+        got = _width(specs[key], features)
+        if got != n:
+            raise MappingError(f"{where}.{key}: selects {got} dims, the embodiment needs {n}")
+    base = np.asarray(raw.get("camera_to_base", np.eye(4)), dtype=np.float64)
+    if base.shape != (4, 4) or not np.allclose(base[3], [0, 0, 0, 1]):
+        raise MappingError(f"{where}.camera_to_base: expected a 4x4 rigid transform")
+    valid = parse_column(raw["valid"], features, f"{where}.valid") if "valid" in raw else None
+    if valid is not None and _width(valid, features) != 1:
+        raise MappingError(f"{where}.valid: must select one dim")
+    return HandMapping(
+        translation_scale=_unit(raw, "translation_unit", TRANSLATION_UNITS, "m", where),
+        rotation_format=fmt,
+        rotation_scale=_unit(raw, "rotation_unit", ANGLE_UNITS, "rad", where),
+        joint_scale=_unit(raw, "joint_unit", ANGLE_UNITS, "rad", where),
+        camera_to_base=base,
+        valid=valid,
+        **specs,
+    )
+
+
+def load_mapping(
+    path: str | Path, features: dict[str, dict[str, Any]], embodiment: Embodiment
+) -> EmbodimentMapping:
+    """The mapping file ``path`` checked against a dataset's ``features`` and ``embodiment``."""
+    path = Path(path)
+    raw = _load_raw(path)
+    if not isinstance(raw, dict):
+        raise MappingError(f"{path}: expected a mapping with camera, fov or intrinsics, and hands")
+    unknown = sorted(set(raw) - {"camera", "fov", "intrinsics", "hands"})
+    if unknown:
+        raise MappingError(f"{path}: unknown keys {unknown}; known: camera, fov, intrinsics, hands")
+    videos = [k for k, f in features.items() if f.get("dtype") == "video"]
+    if raw.get("camera") not in videos:
+        raise MappingError(
+            f"{path}: camera {raw.get('camera')!r} is not a video feature; "
+            f"available: {', '.join(videos) or 'none'}"
+        )
+    if ("fov" in raw) == ("intrinsics" in raw):
+        raise MappingError(f"{path}: give exactly one of fov [x, y] (rad) or intrinsics (3x3, px)")
+    fov = intrinsics = None
+    if "fov" in raw:
+        fov_arr = np.asarray(raw["fov"], dtype=np.float64)
+        if fov_arr.shape != (2,) or not np.all((fov_arr > 0) & (fov_arr < np.pi)):
+            raise MappingError(f"{path}: fov must be [horizontal, vertical] in radians, each in (0, pi)")
+        fov = (float(fov_arr[0]), float(fov_arr[1]))
+    else:
+        intrinsics = np.asarray(raw["intrinsics"], dtype=np.float64)
+        if intrinsics.shape != (3, 3) or intrinsics[0, 0] <= 0 or intrinsics[1, 1] <= 0:
+            raise MappingError(f"{path}: intrinsics must be a 3x3 pinhole matrix with positive focal lengths")
+    hands_raw = raw.get("hands")
+    if not isinstance(hands_raw, dict) or not hands_raw or set(hands_raw) - set(SIDES):
+        raise MappingError(f"{path}: hands must map 'left' and/or 'right' to their fields")
+    joints = embodiment.hand_dim - 6
+    hands = {
+        side: _hand(h, features, joints, f"{path}: hands.{side}")
+        for side, h in hands_raw.items()
+        if h is not None
+    }
+    return EmbodimentMapping(path, raw["camera"], hands, fov, intrinsics)
+
+
+def _rotations(values: np.ndarray, hand: HandMapping) -> np.ndarray:
+    if hand.rotation_format == "quat_xyzw":
+        return quat_xyzw_to_matrix(values)
+    if hand.rotation_format == "quat_wxyz":
+        return quat_xyzw_to_matrix(values[:, [1, 2, 3, 0]])
+    angles = values * hand.rotation_scale
+    return (
+        axis_angle_to_matrix(angles) if hand.rotation_format == "axis_angle" else euler_xyz_to_matrix(angles)
+    )
+
+
+@dataclass
+class LeRobotEpisode:
+    """One LeRobot episode as a `TeleEpisode` plus per-frame ``tasks`` and the ``video_frames`` ``(T,)``
+    index of each frame in the episode's video file."""
+
+    id: str
+    tele: TeleEpisode
+    tasks: list[str]
+    video_frames: np.ndarray
+
+
+class LeRobotRobotData:
+    """A LeRobot robot dataset read through an embodiment mapping (episodes read on first use)."""
+
+    def __init__(self, root: str | Path, mapping_path: str | Path | None, embodiment: Embodiment):
+        self.root = Path(root)
+        if embodiment.hand_dim != XHAND_HAND_DIM:
+            raise MappingError(
+                f"embodiment {embodiment.name} has {embodiment.hand_dim} dims per hand; robot fine-tuning "
+                f"takes {XHAND_HAND_DIM} (6 end-effector dims + {XHAND_HAND_DIM - 6} joints)"
+            )
+        if mapping_path is None:
+            raise MappingError(
+                f"{self.root}: a LeRobot dataset needs an embodiment mapping file (data.lerobot_mapping=FILE)"
+            )
+        self.reader = LeRobotReader(self.root)
+        self.embodiment = embodiment
+        self.mapping = load_mapping(mapping_path, self.reader.features, embodiment)
+        self.episode_ids = [f"episode_{ref.index:06d}" for ref in self.reader.episodes]
+        self._episodes: dict[str, LeRobotEpisode] = {}
+
+    @property
+    def name(self) -> str:
+        return self.root.name.replace("_", "-") or "lerobot"
+
+    def _image_size(self) -> tuple[int, int]:
+        shape = self.reader.features[self.mapping.camera]["shape"]
+        return int(shape[0]), int(shape[1])
+
+    def intrinsics(self) -> np.ndarray:
+        """``(3, 3)`` px of the camera's frames (from the mapping's intrinsics or FoV)."""
+        if self.mapping.intrinsics is not None:
+            return self.mapping.intrinsics
+        fov_x, fov_y = self.mapping.fov
+        return intrinsics_from_fov(fov_x, self._image_size(), fov_y)
+
+    def episode(self, episode_id: str) -> LeRobotEpisode:
+        if episode_id not in self._episodes:
+            self._episodes[episode_id] = self._read(self.episode_ids.index(episode_id))
+        return self._episodes[episode_id]
+
+    def _read(self, position: int) -> LeRobotEpisode:
+        cols = self.reader.episode_columns(position, self.mapping.columns())
+        T = len(cols["index"])
+        hands = {}
+        for side in SIDES:
+            hand = self.mapping.hands.get(side)
+            if hand is None:
+                hands[side] = RobotHandTrack(
+                    np.broadcast_to(np.eye(4), (T, 4, 4)).copy(),
+                    np.zeros((T, XHAND_JOINTS)),
+                    np.zeros((T, XHAND_JOINTS)),
+                    np.zeros(T, bool),
+                )
+                continue
+            t = (
+                hand.translation.take(cols[hand.translation.column]).astype(np.float64)
+                * hand.translation_scale
+            )
+            R = _rotations(hand.rotation.take(cols[hand.rotation.column]).astype(np.float64), hand)
+            state = hand.joint_state.take(cols[hand.joint_state.column]).astype(np.float64) * hand.joint_scale
+            action = (
+                hand.joint_action.take(cols[hand.joint_action.column]).astype(np.float64) * hand.joint_scale
+            )
+            valid = (
+                hand.valid.take(cols[hand.valid.column])[:, 0].astype(bool)
+                if hand.valid is not None
+                else np.ones(T, bool)
+            )
+            mount = invert_se3(hand.camera_to_base) @ make_se3(R, t)
+            hands[side] = RobotHandTrack(mount, state, action, valid)
+        ref = self.reader.episodes[position]
+        tasks = self.reader.task_texts(cols["task_index"])
+        video_frames = np.array(
+            [self.reader.video_frame_index(position, self.mapping.camera, ts)[1] for ts in cols["timestamp"]],
+            dtype=np.int64,
+        )
+        tele = TeleEpisode(
+            path=self.reader.info.data_file(*ref.data_file),
+            instruction=tasks[0] if tasks else "",
+            video_path=ref.videos[self.mapping.camera].path,
+            fps=float(self.reader.fps),
+            intrinsics=self.intrinsics(),
+            hands=hands,
+        )
+        return LeRobotEpisode(self.episode_ids[position], tele, tasks, video_frames)
+
+    def statistics(self, exclude: set[str] = frozenset()) -> tuple[Statistics, int]:
+        """Robot statistics (robot space) of the episodes not in ``exclude``, and their sample count."""
+        ids = [e for e in self.episode_ids if e not in exclude]
+        if not ids:
+            raise LeRobotFormatError(f"{self.root}: no training episodes")
+        total = StatisticsAccumulator(XHAND_HAND_DIM, XHAND_HAND_DIM)
+        samples = 0
+        for episode_id in ids:
+            total.merge(tele_episode_sums(self.episode(episode_id).tele))
+            samples += self.episode(episode_id).tele.num_frames - 1
+        return finish_robot(total, self.name, len(ids)), samples
+
+
+class LeRobotFrameDataset(Dataset):
+    """Every frame but the last of the LeRobot episodes ``episode_ids``, as TeleData samples mapped onto
+    the human layout through the transform stack (no augmentation, as robot data)."""
+
+    def __init__(
+        self,
+        data: LeRobotRobotData,
+        episode_ids: Sequence[str],
+        statistics: Statistics,
+        load_images: bool = True,
+        name: str = "lerobot",
+    ):
+        statistics.expect("robot")
+        self.data = data
+        self.transforms = default_stack(statistics, data.embodiment)
+        self.load_images = load_images
+        self.name = name
+        self.episodes = [data.episode(e) for e in episode_ids]
+        self._pairs = [(e, f) for e, ep in enumerate(self.episodes) for f in range(ep.tele.num_frames - 1)]
+        self._readers: dict[Path, VideoReader] = {}
+
+    def __len__(self) -> int:
+        return len(self._pairs)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        return self.transforms(self.raw(index)).item(self.name)
+
+    def raw(self, index: int) -> Sample:
+        """The raw robot sample behind item ``index``: its instruction is the frame's task."""
+        e, frame = self._pairs[int(index)]
+        episode = self.episodes[e]
+        image = None
+        if self.load_images:
+            path = episode.tele.video_path
+            if path not in self._readers:
+                self._readers[path] = VideoReader(path, threads=1)
+            image = self._readers[path].frame(int(episode.video_frames[frame]))
+        sample = robot_sample(episode.tele, frame, image, embodiment=self.data.embodiment.name)
+        return dataclasses.replace(sample, instruction=episode.tasks[frame])
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_readers"] = {}  # open decoders never cross a process boundary
+        return state
