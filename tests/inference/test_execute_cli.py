@@ -1,6 +1,11 @@
 """``handvla execute`` end to end: a policy server on the tiny model, the simulated hand as the driver."""
 
+import os
 import socket
+import subprocess
+import sys
+import time
+import urllib.request
 
 import numpy as np
 import pytest
@@ -212,3 +217,45 @@ def test_simulated_hand_refuses_bad_settings():
     ]:
         with pytest.raises(ValueError, match=match):
             SimulatedHand(**kwargs)
+
+
+def test_serve_and_execute_commands_as_processes(tiny_model_dir, tmp_path):
+    """The two commands as a user runs them: ``handvla serve`` in one process, ``handvla execute``
+    with the simulated hand in another."""
+    handvla = [sys.executable, "-c", "from handvla.cli import main; main()"]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    (tmp_path / "token").write_text(TOKEN)
+    env = {**os.environ, "HANDVLA_SERVE_TOKEN": ""}
+    serve_log = (tmp_path / "serve.log").open("wb")
+    serve = subprocess.Popen(
+        [*handvla, "serve", "--model", str(tiny_model_dir), "--port", str(port), "--ddim-steps", "2",
+         "--token-file", str(tmp_path / "token")],
+        stdout=subprocess.DEVNULL, stderr=serve_log, env=env,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 240
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=2) as resp:
+                    if resp.status == 200:
+                        break
+            except OSError:
+                pass
+            assert serve.poll() is None, (tmp_path / "serve.log").read_text()
+            assert time.monotonic() < deadline, "handvla serve did not come up"
+            time.sleep(0.25)
+        log = tmp_path / "run.npz"
+        done = subprocess.run(
+            [*handvla, "execute", "--server", f"ws://127.0.0.1:{port}", "--driver", DRIVER,
+             "--token-file", str(tmp_path / "token"), "--driver-arg", f"log={log}", "--steps", "7"],
+            capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        assert "7 steps, 2 policy requests" in done.stdout and not done.stderr
+        assert np.load(log)["observed_steps"].tolist() == [0, 6]
+    finally:
+        serve.terminate()
+        serve.wait(timeout=60)
+        serve_log.close()
