@@ -25,6 +25,7 @@ COMMANDS = [
     ["episodes", "index"],
     ["episodes", "sample"],
     ["episodes", "export-official"],
+    ["episodes", "export-lerobot"],
     ["stats", "compute"],
     ["model", "init"],
     ["model", "import-official"],
