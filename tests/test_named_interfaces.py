@@ -38,6 +38,7 @@ COMMANDS = [
     ["bench", "grasp"],
     ["analyze"],
     ["view"],
+    ["retarget"],
 ]
 
 

@@ -13,6 +13,7 @@ from handvla.cli.hands import hands
 from handvla.cli.motion import motion
 from handvla.cli.predict import predict
 from handvla.cli.process import demo, process
+from handvla.cli.retarget import retarget
 from handvla.cli.serve import serve
 from handvla.cli.train import train_command
 from handvla.cli.view import view
@@ -34,6 +35,7 @@ app.command("process")(process)
 app.command("demo")(demo)
 app.command("caption")(caption)
 app.command("view")(view)
+app.command("retarget")(retarget)
 
 
 def main() -> None:

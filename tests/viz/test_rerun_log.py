@@ -143,3 +143,37 @@ def test_official_example_recording(tmp_path, example_episode_path):
     video = "03cc49c3-a7d1-445b-9a2a-545c4fae6843"
     assert times[f"/world/{video}/camera/image"] == set(range(25))
     assert rows[f"/world/{video}/{example_episode_path.stem}/right/skeleton"] == 25
+
+
+def test_predict_writes_a_recording(tmp_path):
+    """`handvla predict ... --rrd`: the image, and every sample's skeleton at each of the 17 poses."""
+    from PIL import Image
+
+    from handvla.episodes.npy_io import encode_episode_dict
+    from handvla.model.checkpoints import init_model
+
+    model = init_model("tiny", tmp_path / "tiny")
+    image = tmp_path / "scene.png"
+    Image.fromarray(np.random.default_rng(1).integers(0, 255, (120, 160, 3), dtype=np.uint8)).save(image)
+    eye = np.eye(3, dtype=np.float32)
+    hand = {
+        0: {
+            "beta": np.zeros(10, np.float32),
+            "hand_pose": np.broadcast_to(eye, (15, 3, 3)).copy(),
+            "global_orient": eye,
+            "transl": np.array([0.05, 0.05, 0.45], np.float32),
+        }
+    }
+    state = tmp_path / "state.npy"
+    state.write_bytes(encode_episode_dict({"left": {}, "right": hand, "fov_x": 60.0}))
+    rrd = tmp_path / "pred.rrd"
+    args = ["predict", "--model", str(model), "--image", str(image), "--out", str(tmp_path / "out"),
+            "--instruction", "Left hand: None. Right hand: Pick up the cup.", "--state", str(state),
+            "--samples", "2", "--ddim-steps", "2", "--no-video", "--rrd", str(rrd)]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert f"rrd: {rrd}" in result.output
+    rows, times = read_rows(rrd)
+    assert times["/samples/0/right/skeleton"] == times["/samples/1/right/skeleton"] == set(range(17))
+    assert "/samples/0/left/skeleton" not in rows
+    assert rows["/camera/image"] == 2

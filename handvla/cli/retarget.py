@@ -1,0 +1,60 @@
+"""`handvla retarget`: human hand motion (an episode or a prediction) -> robot hand joint trajectories."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from handvla.cli.common import clean_errors
+
+
+def retarget(
+    source: Annotated[Path, typer.Argument(help="An episode .npy or a handvla predict prediction.npz.")],
+    hand: Annotated[
+        str,
+        typer.Option(
+            help="A dex-retargeting config file, or the name of one in dex_retargeting/configs/teleop/."
+        ),
+    ],
+    out: Annotated[Path, typer.Option(help="Output .npz (qpos, joint_names, joint_limits, valid, errors).")],
+    urdf_dir: Annotated[
+        Path | None,
+        typer.Option(help="Where the config's relative urdf_path resolves (default $HANDVLA_URDF_DIR)."),
+    ] = None,
+    method: Annotated[
+        str | None,
+        typer.Option(
+            help="dexpilot, vector or angle (the paper's angle matching); default: the config's type."
+        ),
+    ] = None,
+    side: Annotated[
+        str | None, typer.Option(help="The human hand: left or right (default: the episode's main hand).")
+    ] = None,
+    sample: Annotated[int, typer.Option(help="Which sampled chunk of a prediction.")] = 0,
+) -> None:
+    """Turn one human hand's keypoints into the robot hand's joint positions, frame by frame."""
+    import numpy as np
+
+    from handvla.episodes.atomic import atomic_write_bytes
+    from handvla.retarget.human import load_human_hand
+    from handvla.retarget.robot import Retargeter
+
+    with clean_errors():
+        human = load_human_hand(source, side, sample)
+        retargeter = Retargeter(hand, urdf_dir, method)
+        result = retargeter.run(human)
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, **result.arrays())
+        atomic_write_bytes(out, buffer.getvalue())
+    valid = result.valid
+    typer.echo(
+        f"wrote {out}: {len(valid)} frames ({int(valid.sum())} with the {human.side} hand), "
+        f"{len(result.joint_names)} joints of {result.config} ({result.robot_side}), method {result.method}"
+    )
+    typer.echo(
+        f"fingertip vector error {np.nanmean(result.vector_error) * 1000:.1f} mm "
+        f"(rest pose {np.nanmean(result.rest_error) * 1000:.1f} mm)"
+    )

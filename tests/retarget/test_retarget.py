@@ -1,0 +1,241 @@
+"""Retargeting human hands to robot hands: the hand frame, dex-retargeting's optimisers, the paper's angle
+matching, the CLI and the executor adapter, on a generated URDF (and the shipped hands when
+../shared has them)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from robot_hand import FINGERS, robot_keypoints, write_hand
+from typer.testing import CliRunner
+
+pytest.importorskip("dex_retargeting", reason="dex-retargeting is not installed (the retarget extra)")
+
+from handvla.cli import app
+from handvla.episodes.npy_io import write_episode
+from handvla.episodes.synthetic import make_synthetic_episode
+from handvla.geometry import random_rotations
+from handvla.retarget.angle import human_angles, map_to_robot, parse_angle_map
+from handvla.retarget.human import HumanHand, hand_frame, load_human_hand, mirror, to_hand_frame
+from handvla.retarget.robot import Retargeter
+
+SHARED_HANDS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "robot_hands"
+SHIPPED = {
+    "inspire_hand_right_dexpilot.yml": 12,
+    "allegro_hand_right.yml": 16,
+    "leap_hand_right.yml": 16,
+    "ability_hand_right.yml": 10,
+}
+
+
+@pytest.fixture(scope="module")
+def hand(tmp_path_factory):
+    return write_hand(tmp_path_factory.mktemp("hand"))
+
+
+def robot_motion(retargeter: Retargeter, num_frames: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Random joint positions within the limits and the keypoints they put the generated hand in."""
+    rng = np.random.default_rng(seed)
+    lo, hi = retargeter.joint_limits.T
+    q = lo + rng.random((num_frames, len(lo))) * (hi - lo) * 0.8 + 0.1 * (hi - lo)
+    return q, np.array([robot_keypoints(retargeter.robot, qi) for qi in q])
+
+
+def test_hand_frame_is_the_palm_frame_and_invariant(hand):
+    urdf_dir, config = hand
+    r = Retargeter(config, urdf_dir)
+    _, points = robot_motion(r, 3)
+    # the generated hand's keypoints are in its palm frame already: the frame is the identity
+    np.testing.assert_allclose(hand_frame(points, "right"), np.broadcast_to(np.eye(3), (3, 3, 3)), atol=1e-12)
+    R = random_rotations(3, np.random.default_rng(1))
+    moved = np.einsum("tij,tkj->tki", R, points) + [0.3, -0.1, 0.5]
+    np.testing.assert_allclose(to_hand_frame(moved, "right"), points - points[:, :1], atol=1e-12)
+    # a left hand (the mirror image) in the left frame gives the same coordinates up to the y flip
+    left = to_hand_frame(mirror(moved), "left")
+    np.testing.assert_allclose(left * [1, -1, 1], points - points[:, :1], atol=1e-12)
+    # and driving a right robot with a left human hand mirrors it back
+    np.testing.assert_allclose(
+        to_hand_frame(mirror(moved), "left", "right"), points - points[:, :1], atol=1e-12
+    )
+
+
+@pytest.mark.parametrize("method", ["vector", "dexpilot", "angle"])
+def test_generated_hand_beats_rest_pose_within_limits(hand, method):
+    urdf_dir, config = hand
+    r = Retargeter(config, urdf_dir, method)
+    _, points = robot_motion(r, 12)
+    valid = np.ones(12, dtype=bool)
+    valid[5] = False
+    result = r.run(HumanHand(points, valid, "right", "generated"))
+    assert result.qpos.shape == (12, len(r.joint_names)) and result.method == method
+    lo, hi = result.joint_limits.T
+    assert np.all(result.qpos >= lo) and np.all(result.qpos <= hi)
+    np.testing.assert_array_equal(result.qpos[5], result.qpos[4])  # an invalid frame holds the last joints
+    assert np.isnan(result.vector_error[5]) and not np.isnan(result.vector_error[valid]).any()
+    err, rest = np.nanmean(result.vector_error), np.nanmean(result.rest_error)
+    assert err < 0.5 * rest, (err, rest)
+    if method == "vector":
+        # the robot can reach the motion exactly: the optimiser gets close
+        assert err < 0.01, err
+
+
+def test_angle_matching_recovers_pip_and_dip_joints(hand):
+    """On the robot's own motion, the PIP and DIP angles from keypoint triplets are the robot's joints
+    (identity ranges), and the lateral joints are optimised."""
+    urdf_dir, config = hand
+    r = Retargeter(config, urdf_dir, "angle")
+    q, points = robot_motion(r, 6, seed=2)
+    local = to_hand_frame(points, "right")
+    for t in range(len(q)):
+        qt = r.step(local[t])
+        for f in FINGERS[1:]:
+            for k in (1, 2):
+                i = r.joint_names.index(f"{f}_flex{k}")
+                assert qt[i] == pytest.approx(q[t, i], abs=1e-6)
+
+
+def test_angles_are_signed_and_mapped_linearly():
+    amap = parse_angle_map(
+        {
+            "angles": [
+                {"joint": "j", "triplet": [0, 1, 2], "human_range": [0.0, 1.0], "robot_range": [0.2, 0.7]}
+            ]
+        },
+        "test",
+    )
+    k = np.zeros((3, 21, 3))
+    for t, a in enumerate((0.5, -0.3, 1.5)):
+        k[t, 1] = [0, 0, 1]
+        k[t, 2] = [np.sin(a), 0, 1 + np.cos(a)]  # bent by a about +y
+    angles = human_angles(k, amap.angles)
+    np.testing.assert_allclose(angles[:, 0], [0.5, -0.3, 1.5], atol=1e-12)
+    mapped = map_to_robot(angles, amap.angles, np.array([[0.0, 1.0]]))
+    np.testing.assert_allclose(mapped[:, 0], [0.45, 0.2, 0.7], atol=1e-12)  # linear, then clipped
+
+
+@pytest.mark.parametrize(
+    "raw, message",
+    [
+        ({"angles": [{"joint": "j", "triplet": [0, 1, 30], "human_range": [0, 1]}]}, "0..20"),
+        ({"angles": [{"joint": "j", "triplet": [0, 1, 2], "human_range": [1, 1]}]}, "empty"),
+        ({"lateral_joints": ["a"]}, "none given"),
+        ({"angles": [{"joint": "j", "triplet": [0, 1, 2], "human_range": [0, 1], "bogus": 1}]}, "bogus"),
+    ],
+)
+def test_bad_angle_maps_are_named(raw, message):
+    with pytest.raises(ValueError, match=message):
+        parse_angle_map(raw, "cfg.yml")
+
+
+def test_cli_on_episode_and_prediction(tmp_path, hand):
+    urdf_dir, config = hand
+    episode = make_synthetic_episode(8, seed=4, unkept_frames=(3,))
+    path = write_episode(tmp_path / "Ego4D_v_ep_000000.npy", episode)
+    out = tmp_path / "q.npz"
+    args = ["retarget", str(path), "--hand", str(config), "--urdf-dir", str(urdf_dir), "--out", str(out)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "8 frames (7 with the right hand)" in result.output and "Unable to resolve" not in result.output
+    with np.load(out, allow_pickle=False) as data:
+        assert data["qpos"].shape == (8, 20) and not data["valid"][3]
+        names = {f"{f}_{j}" for f in FINGERS for j in ("spread", "flex0", "flex1", "flex2")}
+        assert str(data["method"]) == "vector" and set(data["joint_names"].tolist()) == names
+    # a prediction: (samples, poses, 21, 3) keypoints of one side
+    pred = tmp_path / "prediction.npz"
+    np.savez(pred, right_keypoints=np.stack([episode.right.joints_camspace[:5]] * 2))
+    result = CliRunner().invoke(app, [*args[:2], *args[2:-1], str(tmp_path / "p.npz"), "--method", "angle"])
+    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(
+        app, ["retarget", str(pred), "--hand", str(config), "--urdf-dir", str(urdf_dir), "--out", str(out)]
+    )
+    assert result.exit_code == 0 and "5 frames" in result.output, result.output
+    assert load_human_hand(pred, sample=1).num_frames == 5
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--method", "position"], "--method must be one of"),
+        (["--side", "middle"], "--side must be left or right"),
+        (["--hand", "no_such_hand"], "no such config file"),
+    ],
+)
+def test_cli_errors(tmp_path, hand, extra, message):
+    urdf_dir, config = hand
+    path = write_episode(tmp_path / "Ego4D_v_ep_000000.npy", make_synthetic_episode(4, seed=1))
+    args = [
+        "retarget",
+        str(path),
+        "--hand",
+        str(config),
+        "--urdf-dir",
+        str(urdf_dir),
+        "--out",
+        str(tmp_path / "x.npz"),
+    ]
+    result = CliRunner().invoke(app, [*args, *extra])
+    assert result.exit_code == 2 and message in result.output, result.output
+
+
+def test_relative_urdf_needs_a_directory(hand, monkeypatch):
+    _, config = hand
+    monkeypatch.delenv("HANDVLA_URDF_DIR", raising=False)
+    with pytest.raises(ValueError, match="--urdf-dir"):
+        Retargeter(config)
+
+
+def test_executor_drives_the_robot_hand_through_the_adapter(hand):
+    from handvla.actions.layout import HUMAN_ACTION_DIM, HUMAN_STATE_DIM
+    from handvla.inference.execution import ChunkExecutor
+    from handvla.retarget.driver import HUMAN_FINGERS, RetargetingDriver
+
+    urdf_dir, config = hand
+    sent = []
+
+    class JointDriver:
+        def __init__(self, state):
+            self.state = state
+
+        def observe(self):
+            return {"state": self.state, "state_mask": np.array([False, True])}
+
+        def send(self, command):
+            sent.append(command)
+
+    state = np.zeros(HUMAN_STATE_DIM)
+    right = HUMAN_ACTION_DIM // 2 + 6  # the right hand's absolute finger angles in an action
+    flat = np.zeros((16, HUMAN_ACTION_DIM))
+    curled = flat.copy()
+    curled[:, right : right + 45] = np.tile([0.0, 0.0, 1.0], 15)  # every finger joint bent about its z
+
+    joints = {}
+    for name, chunk in (("flat", flat), ("curled", curled)):
+        sent.clear()
+        retargeter = Retargeter(config, urdf_dir, "vector")
+        driver = RetargetingDriver(JointDriver(state), {"right": retargeter})
+        ChunkExecutor(lambda _obs, c=chunk: c, driver, embodiment=HUMAN_FINGERS).run(3)
+        assert [c.step for c in sent] == [0, 1, 2] and all(set(c.hands) == {"right"} for c in sent)
+        q = sent[-1].hands["right"].joints
+        lo, hi = retargeter.joint_limits.T
+        assert q.shape == (20,) and np.all(q >= lo) and np.all(q <= hi)
+        joints[name] = q
+    flex = [i for i, n in enumerate(retargeter.joint_names) if "flex" in n and "thumb" not in n]
+    assert joints["curled"][flex].sum() > joints["flat"][flex].sum() + 1.0
+
+
+@pytest.mark.parametrize("config, dof", sorted(SHIPPED.items()))
+@pytest.mark.parametrize("method", ["dexpilot", "vector", "angle"])
+def test_shipped_hands_on_the_example_episode(config, dof, method, example_episode_path):
+    """The four shipped hands retarget the official example better than their rest pose."""
+    if not SHARED_HANDS.is_dir():
+        pytest.skip(f"robot hand URDFs {SHARED_HANDS} are absent (they live in ../shared/data)")
+    human = load_human_hand(example_episode_path)
+    r = Retargeter(config, SHARED_HANDS, method)
+    assert len(r.joint_names) == dof
+    result = r.run(human)
+    assert result.qpos.shape == (human.num_frames, dof)
+    lo, hi = result.joint_limits.T
+    assert np.all(result.qpos >= lo) and np.all(result.qpos <= hi)
+    assert np.nanmean(result.vector_error) < np.nanmean(result.rest_error)
