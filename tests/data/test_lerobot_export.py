@@ -249,3 +249,22 @@ def test_export_command(dataset, tmp_path):
     assert f"4 episodes (2 captioned, 1 na, 1 pending), {total} frames" in result.output
     again = runner.invoke(app, ["episodes", "export-lerobot", str(root), str(tmp_path / "out")])
     assert again.exit_code == 2 and "exists and is not an empty directory" in again.output
+
+
+def test_export_of_the_official_example(example_episode_path, tmp_path):
+    """The real example episode (25 frames, right hand) next to its clip: every frame exported."""
+    from handvla.episodes.npy_io import read_episode
+
+    episode = read_episode(example_episode_path)
+    result = export_lerobot(example_episode_path.parent, tmp_path / "out")
+    assert (result.episodes, result.frames, result.tasks) == (1, episode.num_frames, 1)
+    reader = LeRobotReader(tmp_path / "out")
+    shape = reader.features[CAMERA_KEY]["shape"]
+    expected = episode_frames(episode, (shape[0], shape[1]))
+    got = reader.episode_columns(0, [STATE_KEY, ACTION_KEY, STATE_MASK_KEY])
+    np.testing.assert_array_equal(got[STATE_KEY], expected.state)
+    np.testing.assert_array_equal(got[ACTION_KEY], expected.action)
+    assert got[STATE_MASK_KEY][:, 1].all()  # the right hand is the annotated one
+    assert reader.task_texts(got["task_index"])[0].endswith("Right hand: Pick up the spray bottle.")
+    with VideoReader(reader.episodes[0].videos[CAMERA_KEY].path) as video:
+        assert video.num_frames == episode.num_frames and video.height == shape[0]
