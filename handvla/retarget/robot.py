@@ -345,6 +345,9 @@ class Retargeter:
         self.seq.reset()
         if self.seq.filter is not None:
             self.seq.filter.reset()
+        projected = getattr(self.seq.optimizer, "projected", None)
+        if projected is not None:  # DexPilot's pinch hysteresis
+            projected[:] = False
 
     def reference(self, keypoints: np.ndarray) -> np.ndarray:
         """The optimiser's reference vectors of hand-frame ``keypoints (21, 3)``."""

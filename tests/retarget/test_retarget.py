@@ -225,6 +225,34 @@ def test_executor_drives_the_robot_hand_through_the_adapter(hand):
     assert joints["curled"][flex].sum() > joints["flat"][flex].sum() + 1.0
 
 
+def test_live_keypoints_through_the_adapter(hand):
+    """`send_keypoints`: a hand estimator's or glove's keypoints, in any frame, drive the robot hand."""
+    from handvla.retarget.driver import RetargetingDriver
+
+    urdf_dir, config = hand
+    retargeter = Retargeter(config, urdf_dir, "vector")
+    _, points = robot_motion(retargeter, 4, seed=5)
+    sent = []
+
+    class JointDriver:
+        def observe(self):
+            return {}
+
+        def send(self, command):
+            sent.append(command)
+
+    driver = RetargetingDriver(JointDriver(), {"right": retargeter})
+    R = random_rotations(4, np.random.default_rng(6))
+    for t in range(4):
+        moved = points[t] @ R[t].T + [0.1, 0.2, 0.6]
+        driver.send_keypoints(t, {"right": (moved[0], R[t], moved), "left": (moved[0], R[t], moved)})
+    assert all(set(c.hands) == {"right"} for c in sent)
+    errors = [
+        retargeter.tip_error(c.hands["right"].joints, points[t] - points[t, 0]) for t, c in enumerate(sent)
+    ]
+    assert max(errors) < 0.01, errors
+
+
 @pytest.mark.parametrize("config, dof", sorted(SHIPPED.items()))
 @pytest.mark.parametrize("method", ["dexpilot", "vector", "angle"])
 def test_shipped_hands_on_the_example_episode(config, dof, method, example_episode_path):
