@@ -1,10 +1,18 @@
 """Training-time augmentation of a human sample (official spec §3.7, §3.4 step 8): a
-trajectory-aware virtual camera (with flip), colour jitter, and random state dropout."""
+trajectory-aware virtual camera (with flip), colour jitter, and random state dropout.
+
+When no virtual camera can be made for a sample (a numerical failure of the sampling, a non-finite
+camera, a failed warp) the sample falls back to the official centre crop, so no exception leaves a
+DataLoader worker: the centred square of the short side, the principal point moved to its centre,
+labels untouched, no flip and no colour jitter (the state dropout still applies). The sample says so
+(``augment_fallback``), and the trainer logs how many samples fell back (``augment_fallbacks``).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 
 from handvla.data.color import color_jitter
@@ -19,6 +27,10 @@ from handvla.data.virtual_camera import (
 from handvla.episodes.records import Episode
 from handvla.geometry import fov_from_intrinsics
 
+CAMERA_FAILURES = (ValueError, ArithmeticError, cv2.error)
+"""What a failed virtual-camera draw raises (numpy's LinAlgError is a ValueError); anything else is a
+bug and propagates."""
+
 
 @dataclass(frozen=True)
 class AugmentConfig:
@@ -27,6 +39,58 @@ class AugmentConfig:
     camera: VirtualCameraConfig = field(default_factory=VirtualCameraConfig)
     color_prob: float = 0.8
     state_mask_prob: float = 0.1
+
+
+def centre_crop(sample: HumanSample) -> HumanSample:
+    """The official fallback view of ``sample``: the centred square of the short side of its image
+    (of ``2cy x 2cx`` when it has none), the principal point at the square's centre, the focal and the
+    labels unchanged; ``augment_fallback`` set."""
+    K = np.asarray(sample.intrinsics, dtype=np.float64)
+    if sample.image is not None:
+        height, width = sample.image.shape[:2]
+    else:
+        height, width = round(2 * K[1, 2]), round(2 * K[0, 2])
+    side = min(height, width)
+    y0, x0 = (height - side) // 2, (width - side) // 2
+    image = None
+    if sample.image is not None:
+        image = np.ascontiguousarray(sample.image[y0 : y0 + side, x0 : x0 + side])
+    K = K.copy()
+    K[0, 2] = K[1, 2] = side / 2.0
+    return replace(
+        sample,
+        image=image,
+        intrinsics=K,
+        fov=fov_from_intrinsics(K).astype(np.float32),
+        augment_fallback=True,
+    )
+
+
+def _virtual_view(
+    sample: HumanSample, trajectory_cam: np.ndarray, rng: np.random.Generator, config: AugmentConfig
+) -> HumanSample:
+    """``sample`` through a random virtual camera (labels, intrinsics, FoV, image, colour jitter);
+    raises one of `CAMERA_FAILURES` when the camera cannot be made."""
+    if sample.image is not None:
+        image_size = sample.image.shape[:2]
+    else:
+        image_size = (round(2 * sample.intrinsics[1, 2]), round(2 * sample.intrinsics[0, 2]))
+    camera = sample_virtual_camera(sample.intrinsics, image_size, trajectory_cam, rng, config.camera)
+    if not (np.all(np.isfinite(camera.K)) and np.all(np.isfinite(camera.R_final))):
+        raise ValueError("the sampled virtual camera is not finite")
+    if camera.K[0, 0] <= 0 or camera.K[1, 1] <= 0:
+        raise ValueError(
+            f"the sampled virtual camera has a non-positive focal {camera.K[0, 0], camera.K[1, 1]}"
+        )
+    out = transform_sample_labels(sample, camera.R_final, camera.flipped)
+    image = None
+    if sample.image is not None:
+        image = warp_image(sample.image, sample.intrinsics, camera)
+        if rng.uniform() < config.color_prob:
+            image = color_jitter(image, out.instruction, rng)
+    return replace(
+        out, image=image, intrinsics=camera.K, fov=fov_from_intrinsics(camera.K).astype(np.float32)
+    )
 
 
 def augment_sample(
@@ -38,29 +102,18 @@ def augment_sample(
     """``sample`` seen through a random virtual camera that keeps ``trajectory_cam`` ``(N, 3)`` (the
     main hand's future palm positions in the observation camera) in view; labels, intrinsics, FoV,
     instruction (on flips) and image follow. Without an image only the labels are transformed
-    (the image size is then ``2cy x 2cx``)."""
-    if sample.image is not None:
-        image_size = sample.image.shape[:2]
-    else:
-        image_size = (round(2 * sample.intrinsics[1, 2]), round(2 * sample.intrinsics[0, 2]))
-    camera = sample_virtual_camera(sample.intrinsics, image_size, trajectory_cam, rng, config.camera)
-    out = transform_sample_labels(sample, camera.R_final, camera.flipped)
-    image = None
-    if sample.image is not None:
-        image = warp_image(sample.image, sample.intrinsics, camera)
-        if rng.uniform() < config.color_prob:
-            image = color_jitter(image, out.instruction, rng)
-    state, state_mask = out.current_state, out.current_state_mask
+    (the image size is then ``2cy x 2cx``). A failed camera gives the `centre_crop` view instead."""
+    try:
+        out = _virtual_view(sample, trajectory_cam, rng, config)
+    except CAMERA_FAILURES:
+        out = centre_crop(sample)
     if rng.uniform() < config.state_mask_prob:
-        state, state_mask = np.zeros_like(state), np.zeros_like(state_mask)
-    return replace(
-        out,
-        image=image,
-        intrinsics=camera.K,
-        fov=fov_from_intrinsics(camera.K).astype(np.float32),
-        current_state=state,
-        current_state_mask=state_mask,
-    )
+        out = replace(
+            out,
+            current_state=np.zeros_like(out.current_state),
+            current_state_mask=np.zeros_like(out.current_state_mask),
+        )
+    return out
 
 
 def training_sample(

@@ -4,8 +4,9 @@ Batch (key names in `handvla.data.keys`): ``pixel_values [B, 3, S, S]``, ``input
 (right-padded with the pad id),
 ``attention_mask [B, L]`` bool (``input_ids != pad``), ``actions [B, 16, 192]``,
 ``action_masks [B, 16, 192]``, ``current_state [B, 212]``, ``current_state_mask [B, 212]``,
-``fov [B, 2]``, and ``dataset_names`` (list of str). The processor (tokenizer + image processor) is
-the model's; picklable, so it works in spawned DataLoader workers.
+``fov [B, 2]``, ``dataset_names`` (list of str) and ``augment_fallbacks`` (int: how many of the items'
+augmentations fell back to the centre crop, for the training metrics). The processor (tokenizer +
+image processor) is the model's; picklable, so it works in spawned DataLoader workers.
 """
 
 from __future__ import annotations
@@ -46,4 +47,5 @@ class VLACollator:
         for key in keys.MODEL_ARRAYS:
             batch[key] = torch.from_numpy(np.stack([it[key] for it in items]))
         batch[keys.DATASET_NAMES] = [it[keys.DATASET_NAME] for it in items]
+        batch[keys.AUGMENT_FALLBACKS] = sum(bool(it.get(keys.AUGMENT_FALLBACK, False)) for it in items)
         return batch

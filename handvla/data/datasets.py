@@ -11,6 +11,7 @@ Every item is a dict (official spec §3.4 step 11, §4.1; key names in `handvla.
     current_state_mask  (212,) bool
     fov                 (2,) float32 radians
     dataset_name        str
+    augment_fallback    bool, human items: the augmentation fell back to the centre crop
 
 Raw vectors are Gaussian-normalised first and padded after, so masked entries are exactly 0 in
 normalised space. Random choices (captions, augmentation) come from a generator seeded by
@@ -35,6 +36,7 @@ from torch.utils.data import Dataset
 
 from handvla.actions.embodiments import HUMAN, Embodiment
 from handvla.actions.normalization import Statistics
+from handvla.data import keys
 from handvla.data.augment import AugmentConfig, training_sample
 from handvla.data.records import Sample
 from handvla.data.robot_sample import read_tele_episode, robot_sample
@@ -120,12 +122,17 @@ class HumanFrameDataset(Dataset):
         return np.random.default_rng([self.seed, DRAW_STREAM, int(draw)])
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        return self.transforms(self.raw(index)).item(self.source.name)
+        return self._item(self.raw(index))
 
     def draw(self, index: int, draw: int) -> dict[str, Any]:
         """Item ``index`` as the run's ``draw``-th draw (a number the sampler owns, unique per draw):
         its random choices are seeded by ``(seed, draw)``, not by the index."""
-        return self.transforms(self.raw(index, draw)).item(self.source.name)
+        return self._item(self.raw(index, draw))
+
+    def _item(self, sample: Sample) -> dict[str, Any]:
+        item = self.transforms(sample).item(self.source.name)
+        item[keys.AUGMENT_FALLBACK] = sample.augment_fallback
+        return item
 
     def raw(self, index: int, draw: int | None = None) -> Sample:
         """The raw (augmented, not normalised) sample behind item ``index`` (of ``draw``)."""

@@ -32,5 +32,10 @@ INPUT_IDS = "input_ids"
 ATTENTION_MASK = "attention_mask"
 DATASET_NAMES = "dataset_names"
 
+#: A dataset item's flag: its augmentation fell back to the centre crop (`handvla.data.augment`);
+#: a batch's count of such items, also the name of the training metric.
+AUGMENT_FALLBACK = "augment_fallback"
+AUGMENT_FALLBACKS = "augment_fallbacks"
+
 #: The array fields of a model input, stacked by the collator.
 MODEL_ARRAYS = (ACTIONS, ACTION_MASKS, STATE, STATE_MASK, FOV)

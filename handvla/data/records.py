@@ -51,10 +51,13 @@ class Observation:
 @dataclass(kw_only=True)
 class Sample(Observation):
     """An `Observation` with its raw action chunk: ``action_list`` ``(16, A)`` (human 102, a robot
-    hand ``2 * hand_dim``) and the per-step hand mask ``action_mask`` ``(16, 2)`` bool."""
+    hand ``2 * hand_dim``) and the per-step hand mask ``action_mask`` ``(16, 2)`` bool.
+    ``augment_fallback``: the augmentation could not make a virtual camera and used the centre crop
+    (`handvla.data.augment.centre_crop`)."""
 
     action_list: np.ndarray
     action_mask: np.ndarray
+    augment_fallback: bool = False
 
     def observation(self) -> Observation:
         """The observation part (what a deployed model would be given)."""

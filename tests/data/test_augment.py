@@ -180,3 +180,33 @@ def test_centre_is_uniform_in_image_coordinates_and_clamped_to_the_nearest_bound
     assert far[1] - half > valid[1]
     assert sample_centre(fov_src, fov_tgt, focal, 0.5, far, rng) == valid[1]
     assert sample_centre(fov_src, fov_tgt, focal, 0.5, 1.0 - far[::-1], rng) == valid[0]
+
+
+BROKEN_CAMERA = AugmentConfig(camera=VirtualCameraConfig(aspect_range=(1.0, np.inf)), state_mask_prob=0.0)
+"""An aspect range no draw can come from (numpy refuses the infinite range): every camera fails."""
+
+
+def test_a_failed_virtual_camera_falls_back_to_the_centre_crop():
+    rng = np.random.default_rng(8)
+    image = rng.integers(0, 255, (*SIZE, 3), dtype=np.uint8)
+    s = _sample(rng, image)
+    out = augment_sample(s, _trajectory(rng, 0.01), rng, BROKEN_CAMERA)
+    assert out.augment_fallback
+    np.testing.assert_array_equal(out.image, image[:, 56:424])  # the centred 368 x 368 square
+    np.testing.assert_array_equal(out.intrinsics, intrinsics_matrix(218.3, 223.2, 184.0, 184.0))
+    np.testing.assert_allclose(out.fov, 2 * np.arctan(368 / (2 * np.array([218.3, 223.2]))), rtol=1e-6)
+    for name in ("action_list", "action_mask", "current_state", "current_state_mask", "instruction"):
+        np.testing.assert_array_equal(getattr(out, name), getattr(s, name))  # labels untouched, no flip
+    # without an image the square is that of the 2cx x 2cy frame
+    bare = augment_sample(_sample(rng), _trajectory(rng, 0.01), rng, BROKEN_CAMERA)
+    assert bare.augment_fallback and bare.image is None
+    np.testing.assert_array_equal(bare.intrinsics, out.intrinsics)
+    # trajectories no camera can be fitted to fall back under the official parameters too
+    for trajectory in (np.zeros((0, 3)), np.full((5, 3), np.nan)):
+        assert augment_sample(s, trajectory, rng).augment_fallback
+    assert not augment_sample(s, _trajectory(rng, 0.01), rng).augment_fallback
+    # the state dropout still applies after a fallback
+    dropped = augment_sample(
+        s, _trajectory(rng, 0.01), rng, AugmentConfig(camera=BROKEN_CAMERA.camera, state_mask_prob=1.0)
+    )
+    assert dropped.augment_fallback and not dropped.current_state_mask.any()
