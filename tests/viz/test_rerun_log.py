@@ -15,7 +15,9 @@ from handvla.episodes.npy_io import read_episode, write_episode
 from handvla.episodes.synthetic import make_synthetic_episode
 from handvla.video.writer import write_video
 
-rerun_chunk = pytest.importorskip("rerun.chunk", reason="rerun-sdk is not installed (the viz extra)")
+rerun_chunk = pytest.importorskip(
+    "rerun.chunk", reason="rerun-sdk >= 0.46 (the viz extra, with its RRD reader) is not installed"
+)
 
 
 def read_rows(rrd: Path) -> tuple[Counter, dict[str, set[int]]]:
