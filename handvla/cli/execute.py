@@ -156,7 +156,8 @@ def execute(
                 try:
                     executor.run(steps)
                 except PolicyServerError as exc:
-                    raise ValueError(f"step {executor.step}: {exc}") from None
+                    reason = str(exc).removeprefix("error in inference server: ").removeprefix("error: ")
+                    raise ValueError(f"step {executor.step}: the policy server answered: {reason}") from None
                 except TimeoutError:
                     raise OSError(f"step {executor.step}: no reply from {server} in {timeout:g} s") from None
                 except ConnectionClosed as exc:

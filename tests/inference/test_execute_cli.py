@@ -9,6 +9,7 @@ import urllib.request
 
 import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from handvla.actions.embodiments import XHAND
@@ -259,3 +260,20 @@ def test_serve_and_execute_commands_as_processes(tiny_model_dir, tmp_path):
         serve.terminate()
         serve.wait(timeout=60)
         serve_log.close()
+
+
+def test_out_of_device_memory_on_the_server_is_reported_with_the_hint(server, monkeypatch, tmp_path):
+    def exhausted(*args, **kwargs):
+        raise torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(type(server.predictor.model), "_predict_chunks", exhausted)
+        result = _execute(server, "--driver-arg", f"log={tmp_path / 'oom.npz'}", "--steps", "3")
+    assert result.exit_code == 2
+    message = " ".join(result.output.split())
+    assert "step 0: the policy server answered: DeviceError: out of device memory while predicting" in message
+    assert "--dtype bfloat16" in message and "Traceback" not in message
+    assert np.load(tmp_path / "oom.npz")["observed_steps"].tolist() == [0]  # the driver was closed
+    with PolicyClient("127.0.0.1", server.port, api_key=TOKEN) as client:  # still serving
+        observation = SimulatedHand().observe()
+        assert client.infer(observation)["actions"].shape == (1, 16, 102)
