@@ -3,7 +3,8 @@
 usage: python lerobot_create_robot.py COLUMNS.npz OUT_ROOT
 COLUMNS.npz holds `lengths` (E,), `tasks` (task texts), `images` (sum T, H, W, 3) uint8 and the
 concatenated columns `observation.state` (sum T, 18) float32, `action` (sum T, 12) float32,
-`observation.right_valid` (sum T, 1) bool, `task_index` (sum T,). Videos are encoded with h264.
+`observation.right_valid` (sum T, 1) bool, `observation.quat_wxyz` (sum T, 4), `observation.euler`
+(sum T, 3) float32, `task_index` (sum T,). Videos are encoded with h264.
 """
 
 import logging
@@ -39,6 +40,8 @@ def main() -> None:
         },
         "action": {"dtype": "float32", "shape": (12,), "names": [f"joint_{k}" for k in range(12)]},
         "observation.right_valid": {"dtype": "bool", "shape": (1,), "names": None},
+        "observation.quat_wxyz": {"dtype": "float32", "shape": (4,), "names": ["w", "x", "y", "z"]},
+        "observation.euler": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
     }
     dataset = LeRobotDataset.create(
         "handvla/robot", fps=int(columns["fps"]), features=features, root=out, robot_type="xhand_arm",
@@ -54,6 +57,8 @@ def main() -> None:
                     "observation.state": columns["observation.state"][row],
                     "action": columns["action"][row],
                     "observation.right_valid": columns["observation.right_valid"][row],
+                    "observation.quat_wxyz": columns["observation.quat_wxyz"][row],
+                    "observation.euler": columns["observation.euler"][row],
                     "task": tasks[int(columns["task_index"][row])],
                 }
             )

@@ -29,7 +29,7 @@ from handvla.data.lerobot.layout import (
 )
 from handvla.data.robot_sample import read_tele_episode
 from handvla.data.synthetic_robot import write_synthetic_tele_episode
-from handvla.geometry import matrix_to_axis_angle
+from handvla.geometry import matrix_to_axis_angle, matrix_to_euler_xyz, matrix_to_quat_xyzw
 from handvla.video.writer import VideoWriter, write_video
 
 SIZE = (48, 64)
@@ -70,7 +70,8 @@ def camera_to_base(tele: Path) -> np.ndarray:
 def robot_columns(tele: Path) -> list[dict[str, np.ndarray]]:
     """Per episode the LeRobot columns of the TeleData episodes in ``tele``: state (T, 18) float32
     [mount position mm, rotation vector deg, measured joints deg], action (T, 12) commanded joints deg,
-    valid (T, 1) bool, task_index (T,) (the second half of each episode does the second task)."""
+    valid (T, 1) bool, task_index (T,) (the second half of each episode does the second task); the
+    rotation also as a wxyz quaternion (T, 4) and as 'xyz' Euler angles in rad (T, 3)."""
     base = camera_to_base(tele)
     out = []
     for path in sorted(tele.glob("*.h5")):
@@ -91,6 +92,10 @@ def robot_columns(tele: Path) -> list[dict[str, np.ndarray]]:
                 "observation.state": state.astype(np.float32),
                 "action": np.rad2deg(hand.joint_action).astype(np.float32),
                 "observation.right_valid": hand.valid[:, None],
+                "observation.quat_wxyz": matrix_to_quat_xyzw(in_base[:, :3, :3])[:, [3, 0, 1, 2]].astype(
+                    np.float32
+                ),
+                "observation.euler": matrix_to_euler_xyz(in_base[:, :3, :3]).astype(np.float32),
                 "task_index": (np.arange(T) >= T // 2).astype(np.int64),
             }
         )
@@ -133,6 +138,8 @@ def write_lerobot_robot(root: Path, tele: Path) -> Path:
         "observation.state": {"dtype": "float32", "shape": [18], "names": STATE_NAMES},
         "action": {"dtype": "float32", "shape": [12], "names": JOINT_NAMES},
         "observation.right_valid": {"dtype": "bool", "shape": [1], "names": None},
+        "observation.quat_wxyz": {"dtype": "float32", "shape": [4], "names": ["w", "x", "y", "z"]},
+        "observation.euler": {"dtype": "float32", "shape": [3], "names": ["x", "y", "z"]},
         **DEFAULT_FEATURES,
     }
     tables, rows, total = [], [], 0

@@ -87,6 +87,27 @@ def test_lerobot_samples_are_the_teledata_samples(tmp_path):
     _check_against_teledata(data, tele)
 
 
+@pytest.mark.parametrize(
+    "rotation, fmt, unit",
+    [("observation.quat_wxyz", "quat_wxyz", "rad"), ("observation.euler[x, y, z]", "euler_xyz", "rad")],
+)
+def test_rotation_formats_give_the_same_poses(tmp_path, rotation, fmt, unit):
+    tele = tele_dir(tmp_path / "tele", lengths=(22,))
+    root = write_lerobot_robot(tmp_path / "lr", tele)
+    reference = LeRobotRobotData(root, write_mapping(tmp_path / "a.yaml", tele), XHAND)
+    other = LeRobotRobotData(
+        root,
+        write_mapping(tmp_path / "b.yaml", tele, rotation=rotation, rotation_format=fmt, rotation_unit=unit),
+        XHAND,
+    )
+    want = reference.episode("episode_000000").tele.hands["right"].mount_in_cam
+    got = other.episode("episode_000000").tele.hands["right"].mount_in_cam
+    np.testing.assert_allclose(got, want, atol=ATOL)
+    np.testing.assert_allclose(
+        want, read_tele_episode(tele / "ep0.h5").hands["right"].mount_in_cam, atol=ATOL
+    )
+
+
 def test_the_tiny_model_fine_tunes_on_a_lerobot_dataset(tmp_path):
     torch.set_num_threads(2)
     tele = tele_dir(tmp_path / "tele")
