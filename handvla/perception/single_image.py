@@ -20,26 +20,27 @@ Steps, all with the CPU components of the video pipeline:
    = 60° horizontal (the static-camera default of `handvla.perception.intrinsics`; single-image
    self-calibration is not available on CPU), square pixels, principal point at the centre of the image
    as passed (i.e. after any EXIF transpose).
-3. **Depth**: the palm lift of `hand3d` with `DEFAULT_HAND_SCALE` (one frame, no temporal smoothing),
-   without the video path's bone-length ray lift (`hand3d.ray_lift`: 23.5° instead of 5.8° on 0002.jpg).
-   The absolute depth scales with the focal: a wrong FoV moves the hand along its ray, so its image
-   projection stays right.
-4. **Rotations**: `hand3d.fit_rotations` (`solve_ik`, prior "mean", `default_skeleton`), which returns
-   VITRA's stored convention for either side (for a left hand ``global_orient`` is the mirror conjugate
-   ``M R M`` of the right-model rotation, as the official stores it; ``hand_pose`` right-model).
-5. **Fields**: ``joints_cam`` = the lifted joints (on the keypoints' pixel rays, so they project onto
-   ``keypoints_2d`` through ``K``), ``transl`` = the lifted wrist (keypoint 0) in the camera frame (x right,
-   y down, z forward, metres), ``beta`` = zeros (the mean MANO shape; a monocular CPU shape estimate is
-   not better than the mean), all float32 in the state dict. The state holds the highest-scoring hand of
-   each side (`estimate_hands` keeps every hand, two of one side included).
+3. **3D**: the kinematic hand of `handvla.hands.keypoint_fit` fitted to the 2D keypoints (robust
+   reprojection loss, joint limits, hand size from adult anthropometry), started from the palm lift of
+   `hand3d` (MediaPipe's relative depths on the keypoint rays, scaled by `DEFAULT_HAND_SCALE`). The wrist
+   depth follows from the fitted hand's metric size and ``K``; a wrong FoV moves the hand along its ray,
+   so its image projection stays right.
+4. **Rotations**: the fit's wrist and finger rotations, in VITRA's stored convention for either side
+   (for a left hand ``global_orient`` is the mirror conjugate ``M R M`` of the right-model rotation, as
+   the official stores it; ``hand_pose`` right-model).
+5. **Fields**: ``joints_cam`` = the fitted skeleton's joints (they project onto ``keypoints_2d``
+   through ``K`` up to the fit's residual), ``transl`` = the fitted wrist (keypoint 0) in the camera
+   frame (x right, y down, z forward, metres), ``beta`` = zeros (the mean MANO shape; the hand's size is
+   the fit's, a monocular CPU shape estimate is not better than the mean), all float32 in the state
+   dict. The state holds the highest-scoring hand of each side (`estimate_hands` keeps every hand, two
+   of one side included).
 
 `estimate_hand_state` raises `NoHandError` when no hand is found; `estimate_hands` returns ``[]``.
 
 **Measured** on the VITRA example images (reference ``.npy`` FoV, 1707x1280 after the EXIF transpose):
-0002.jpg (right hand) wrist 9.7 px from the reference's projected ``transl``, ``global_orient`` 5.8° off,
-depth 0.61 m against 0.46 m; 0001.jpg (left hand) wrist 91 px off (MediaPipe's wrist is at the visible
-wrist crease, the reference ~3 cm down the forearm) and the hand is labelled "Right" by MediaPipe
-(0.985; the mirror vote leaves it "Right" at 0.76), so it comes out as a right hand.
+0001.jpg (left hand) is labelled "Right" by MediaPipe (0.985; the mirror vote leaves it "Right" at 0.76),
+so it comes out as a right hand; MediaPipe's wrist there is at the visible wrist crease, the
+reference's ~3 cm down the forearm.
 """
 
 from __future__ import annotations
@@ -52,14 +53,9 @@ import numpy as np
 from handvla.actions.layout import BETA_DIM, SIDES
 from handvla.geometry import fov_from_focal, intrinsics_from_fov
 from handvla.hands import HandSkeleton
+from handvla.hands.keypoint_fit import fit_hand
 from handvla.hands.sides import Side
-from handvla.perception.hand3d import (
-    DEFAULT_HAND_SCALE,
-    default_skeleton,
-    fit_rotations,
-    lift_rays,
-    palm_depth,
-)
+from handvla.perception.hand3d import DEFAULT_HAND_SCALE, default_skeleton, lift_rays, palm_depth
 from handvla.perception.hand_search import search_hands
 from handvla.perception.intrinsics import DEFAULT_STATIC_FOV_DEG
 from handvla.perception.protocols import HandObservation
@@ -103,12 +99,13 @@ def check_fov(fov_x_deg: float) -> float:
 def lift_hand(
     obs: HandObservation, K: np.ndarray, skeleton: HandSkeleton, hand_scale: float = DEFAULT_HAND_SCALE
 ) -> ImageHand:
-    """``obs`` in 3D with the pinhole ``K`` ``(3, 3)``: palm lift, then the IK (module docstring)."""
-    q = lift_rays(obs.keypoints_2d, obs.keypoints_z, K)
-    joints = q * palm_depth(q, obs.world, hand_scale)
-    glob, pose, _ = fit_rotations(joints[None], np.ones(1, dtype=bool), obs.side, skeleton)
-    return ImageHand(obs.side, float(obs.score), np.asarray(obs.keypoints_2d, dtype=np.float64), joints,
-                     glob[0], pose[0])  # fmt: skip
+    """``obs`` in 3D with the pinhole ``K`` ``(3, 3)``: the kinematic fit started from the palm lift
+    (module docstring, steps 3-4)."""
+    uv = np.asarray(obs.keypoints_2d, dtype=np.float64)
+    q = lift_rays(uv, obs.keypoints_z, K)
+    start = q * palm_depth(q, obs.world, hand_scale)
+    fit = fit_hand(uv[None], K, skeleton, obs.side, start[None])
+    return ImageHand(obs.side, float(obs.score), uv, fit.joints[0], fit.global_orient[0], fit.hand_pose[0])
 
 
 def estimate_hands(

@@ -12,6 +12,7 @@ from PIL import Image
 
 from handvla.episodes.npy_io import decode_episode_bytes
 from handvla.geometry import geodesic_angle, intrinsics_matrix, project
+from handvla.hands.keypoint_fit import KEYPOINT_SD
 from handvla.hands.sides import MIRROR_X
 from handvla.inference.image_hands import image_camera, label_hand_image
 from handvla.inference.state_file import DEFAULT_FOV_X_DEG, ImageFileError, load_image, read_state_file
@@ -77,7 +78,10 @@ def test_example_image_record_matches_its_state_file(tmp_path):
     assert hand["keypoints_2d"].shape == (21, 2) and hand["joints_cam"].shape == (21, 3)
     assert hand["global_orient"].shape == (3, 3) and hand["hand_pose"].shape == (15, 3, 3)
     K = np.asarray(record["K"])
-    np.testing.assert_allclose(project(hand["joints_cam"], K), hand["keypoints_2d"], atol=0.05)
+    # the fitted hand projects onto the keypoints within the fit's keypoint scale (a fraction of its size)
+    miss = np.linalg.norm(project(hand["joints_cam"], K) - hand["keypoints_2d"], axis=-1)
+    size = np.linalg.norm(hand["keypoints_2d"].max(0) - hand["keypoints_2d"].min(0))
+    assert np.median(miss) < KEYPOINT_SD * size
     state = read_state_file(result.state_path)
     assert state.hand_mask.tolist() == [False, True] and state.fov_x_deg == pytest.approx(ref["fov_x"])
     np.testing.assert_allclose(state.hands["right"]["transl"], hand["joints_cam"][0], atol=1e-5)

@@ -1,5 +1,5 @@
-"""The single-image lift of one observation, without MediaPipe: joints on the keypoints' rays, and the
-left-hand storage convention (mirror image of a right hand = a left hand with root M R M, same fingers)."""
+"""The single-image lift of one observation, without MediaPipe: the fitted joints project onto the
+keypoints, and the left-hand storage convention (mirror image of a right hand = a left hand with root M R M, same fingers)."""
 
 from __future__ import annotations
 
@@ -29,11 +29,11 @@ def _observation(rng: np.random.Generator) -> tuple[HandObservation, np.ndarray]
     return HandObservation("right", 0.9, uv, z, joints - joints.mean(0)), K
 
 
-def test_joints_lie_on_the_keypoint_rays_and_rotations_are_valid():
+def test_fitted_joints_project_onto_the_keypoints_and_rotations_are_valid():
     obs, K = _observation(np.random.default_rng(0))
     hand = lift_hand(obs, K, default_skeleton(), hand_scale=1.0)
     assert hand.joints_cam.shape == (NUM_HAND_JOINTS, 3) and hand.hand_pose.shape == (15, 3, 3)
-    np.testing.assert_allclose(project(hand.joints_cam, K), obs.keypoints_2d, atol=1e-6)
+    np.testing.assert_allclose(project(hand.joints_cam, K), obs.keypoints_2d, atol=0.05)
     np.testing.assert_allclose(hand.global_orient @ hand.global_orient.T, np.eye(3), atol=1e-9)
     assert 0.3 < hand.joints_cam[0, 2] < 0.8
 
@@ -46,7 +46,8 @@ def test_mirror_image_of_a_right_hand_is_the_stored_left_hand():
         assert mirrored.side == "left"
         right = lift_hand(obs, K, default_skeleton())
         left = lift_hand(mirrored, K, default_skeleton())
-        np.testing.assert_allclose(left.joints_cam, right.joints_cam @ MIRROR_X, atol=1e-9)
+        # the two fits are the same problem mirrored, solved to the solver's tolerance (~1e-7 m)
+        np.testing.assert_allclose(left.joints_cam, right.joints_cam @ MIRROR_X, atol=1e-6)
         # VITRA's stored convention: the left root is the mirror conjugate, the fingers are shared
         np.testing.assert_allclose(left.global_orient, MIRROR_X @ right.global_orient @ MIRROR_X, atol=1e-6)
         assert float(geodesic_angle(left.hand_pose, right.hand_pose).max()) < 1e-6
