@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -61,7 +61,7 @@ from handvla.data.lerobot.layout import (
     write_table,
     write_tasks,
 )
-from handvla.data.sources import open_sources
+from handvla.data.sources import EpisodeSource, open_sources
 from handvla.episodes.atomic import atomic_write_text, temporary_sibling
 from handvla.episodes.records import CAPTION_NA, CAPTION_PENDING, Episode
 from handvla.geometry import fov_from_intrinsics, resize_intrinsics
@@ -287,7 +287,8 @@ def export_lerobot(
     episodes with their videos) as the LeRobot v3.0 dataset ``out`` (must not exist or be empty).
 
     ``fps``: the dataset's frame rate (default: the first episode video's, rounded); ``repo_id`` is
-    recorded in ``meta/info.json`` (default: ``handvla/<dataset name>``). Episode frames are decoded
+    recorded in ``meta/handvla.json`` (default: ``handvla/<dataset name>``); ``progress(done, total)``
+    is called after each episode. Episode frames are decoded
     at the source video's size, which must be the same for every episode."""
     dataset_dir, out = Path(dataset_dir), Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
@@ -309,7 +310,27 @@ def export_lerobot(
     return result
 
 
-def _export(sources, root: Path, fps: int | None, repo_id: str | None, progress) -> ExportResult:
+def _episode_images(source: EpisodeSource, episode_id: str, episode: Episode) -> Iterator[np.ndarray]:
+    """The decoded ``(H, W, 3)`` uint8 frames of every episode frame, in order."""
+    readers: dict[Path, VideoReader] = {}
+    try:
+        for frame in range(episode.num_frames):
+            path, inner = source.video_frame(episode_id, episode, frame)
+            if path not in readers:
+                readers[path] = VideoReader(path)
+            yield readers[path].frame(inner)
+    finally:
+        for reader in readers.values():
+            reader.close()
+
+
+def _export(
+    sources: list[EpisodeSource],
+    root: Path,
+    fps: int | None,
+    repo_id: str | None,
+    progress: Callable[[int, int], None] | None,
+) -> ExportResult:
     items = [(src, eid) for src in sources for eid in sorted(src.files)]
     if not items:
         raise ExportError(f"{sources[0].root}: no episodes to export")
@@ -336,14 +357,6 @@ def _export(sources, root: Path, fps: int | None, repo_id: str | None, progress)
         episode = src.episode(eid)
         T = episode.num_frames
         first_video, _ = src.video_frame(eid, episode, 0)
-        reader_cache: dict[Path, VideoReader] = {}
-
-        def frame_image(f: int, src=src, eid=eid, episode=episode, cache=reader_cache) -> np.ndarray:
-            path, inner = src.video_frame(eid, episode, f)
-            if path not in cache:
-                cache[path] = VideoReader(path)
-            return cache[path].frame(inner)
-
         if videos is None:
             with VideoReader(first_video) as probe:
                 size = (probe.height, probe.width)
@@ -354,18 +367,13 @@ def _export(sources, root: Path, fps: int | None, repo_id: str | None, progress)
         for task in labels.tasks:
             tasks.setdefault(task, len(tasks))
         v_chunk, v_file, from_ts = videos.start_episode()
-        try:
-            for f in range(T):
-                image = frame_image(f)
-                if image.shape[:2] != size:
-                    raise ExportError(
-                        f"{src.files[eid]}: its video frames are {image.shape[1]}x{image.shape[0]}, the "
-                        f"export's {size[1]}x{size[0]} (all episodes must share one frame size)"
-                    )
-                videos.write(image)
-        finally:
-            for reader in reader_cache.values():
-                reader.close()
+        for image in _episode_images(src, eid, episode):
+            if image.shape[:2] != size:
+                raise ExportError(
+                    f"{src.files[eid]}: its video frames are {image.shape[1]}x{image.shape[0]}, the "
+                    f"export's {size[1]}x{size[0]} (all episodes must share one frame size)"
+                )
+            videos.write(image)
         columns = {
             STATE_KEY: labels.state,
             STATE_MASK_KEY: labels.state_mask,
