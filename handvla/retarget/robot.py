@@ -20,6 +20,8 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+import tempfile
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -72,6 +74,30 @@ def resolve_config(hand: str | Path) -> Path:
     raise ValueError(
         f"--hand {hand}: no such config file, nor a shipped one ({', '.join(shipped_configs())})"
     )
+
+
+_BUILD_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def private_build_dir() -> Iterator[None]:
+    """Have dex-retargeting's build put the URDF copy it writes (a ``dex_retargeting-*`` temporary
+    directory it never removes) into a directory removed afterwards; other temporary files untouched.
+    Builds in this process are serialised while the hook is in place."""
+    original = tempfile.mkdtemp
+
+    with _BUILD_LOCK, tempfile.TemporaryDirectory(prefix="handvla-retarget-") as root:
+
+        def mkdtemp(suffix: str | None = None, prefix: str | None = None, dir: str | None = None) -> str:
+            if prefix == "dex_retargeting-" and dir is None:
+                return original(suffix, prefix, root)
+            return original(suffix, prefix, dir)
+
+        tempfile.mkdtemp = mkdtemp  # type: ignore[assignment]
+        try:
+            yield
+        finally:
+            tempfile.mkdtemp = original  # type: ignore[assignment]
 
 
 @contextlib.contextmanager
@@ -251,7 +277,7 @@ class Retargeter:
             built = _as_method(cfg, self.fingertips, self.method)
         built["urdf_path"] = str(urdf)
         try:
-            with quiet_loader():
+            with quiet_loader(), private_build_dir():
                 self.seq = RetargetingConfig.from_dict(built).build()
                 self.seq_urdf = urdf_model(urdf)
         except (ValueError, KeyError, TypeError, RuntimeError) as err:

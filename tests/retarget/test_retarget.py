@@ -267,3 +267,14 @@ def test_shipped_hands_on_the_example_episode(config, dof, method, example_episo
     lo, hi = result.joint_limits.T
     assert np.all(result.qpos >= lo) and np.all(result.qpos <= hi)
     assert np.nanmean(result.vector_error) < np.nanmean(result.rest_error)
+
+
+def test_build_leaves_no_temporary_urdf_copy(hand, tmp_path, monkeypatch):
+    """dex-retargeting's build writes a URDF copy into a temporary directory it never removes; ours go."""
+    import tempfile
+
+    urdf_dir, config = hand
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    Retargeter(config, urdf_dir, "dexpilot")
+    assert list(tmp_path.iterdir()) == []
+    assert tempfile.mkdtemp.__module__ == "tempfile"
