@@ -195,16 +195,22 @@ def export_official(
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = temporary_sibling(out)
     tmp.mkdir()
+    previous = None
     try:
         (tmp / RELEASE_CONFIG).parent.mkdir()
         (tmp / RELEASE_CONFIG).write_text(json.dumps(release_config, indent=2))
         (tmp / RELEASE_CHECKPOINTS).mkdir()
         torch.save(state_dict, tmp / RELEASE_CHECKPOINTS / CHECKPOINT_NAME)
         statistics.save(tmp / RELEASE_STATISTICS)
-        if out.exists():
-            shutil.rmtree(out)
+        previous = temporary_sibling(out) if out.exists() else None
+        if previous is not None:
+            out.rename(previous)  # the earlier export steps aside, so OUT is never half-written
         tmp.rename(out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        if previous is not None and previous.exists() and not out.exists():
+            previous.rename(out)  # put the earlier export back
         raise
+    if previous is not None:
+        shutil.rmtree(previous)
     return out
