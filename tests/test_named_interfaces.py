@@ -121,3 +121,19 @@ def test_export_official_name_flag():
     assert result.exit_code == 0, result.output
     assert "--official-name" in result.output and "[default: ego4d_other]" in result.output
     assert "<ego4d_cooking_and_cleaning|egoexo4d|epic|ssv2|ego4d_other>" in result.output
+
+
+def test_execute_flags_and_sim_driver():
+    """issue 17: ``handvla execute --server ws://HOST:PORT [--token T] --driver MODULE:CLASS [--steps N]
+    [--execute 6] [--ensemble]``, ``handvla.inference.sim_driver`` and ``model export-official MODEL_DIR
+    OUT``."""
+    result = CliRunner().invoke(app, ["execute", "--help"], env={"COLUMNS": "300"})
+    assert result.exit_code == 0, result.output
+    for flag in ("--server", "--token", "--driver", "--steps", "--execute", "--ensemble"):
+        assert flag in result.output, flag
+    from handvla.inference.execution import RobotDriver
+    from handvla.inference.sim_driver import SimulatedHand
+
+    assert isinstance(SimulatedHand(), RobotDriver)
+    result = CliRunner().invoke(app, ["model", "export-official", "--help"], env={"COLUMNS": "300"})
+    assert result.exit_code == 0 and "MODEL_DIR" in result.output and "OUT" in result.output
