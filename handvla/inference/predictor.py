@@ -1,6 +1,8 @@
 """High-level prediction over raw (un-normalised) states: the deployment recipe of the official
 single-image script (spec §6) and of the robot readme (spec §4.2) around `VLA.predict_action_batch`
-(one observation or a batch: `Predictor.predict_batch`, `Predictor.predict_prepared`).
+(one observation or a batch: `Predictor.predict_batch`, `Predictor.predict_prepared`). A checked
+observation goes through the transform stack of its kind (`handvla.data.transforms`: the model
+directory's ``transforms.json``, which the training datasets applied too), and predicted chunks back.
 
 * Human: raw 122-d state (``[L 51, βL 10, R 51, βR 10]``) + hand masks -> normalise with the model's
   human statistics -> `pad_human_state` (212) and `pad_actions` masks (16 x 192) -> predict ->
@@ -23,12 +25,13 @@ from typing import Any, Literal
 import numpy as np
 from PIL import Image
 
-from handvla.actions.embodiments import XHAND, Embodiment
+from handvla.actions.embodiments import HUMAN, XHAND, Embodiment
 from handvla.actions.instruction import parse_instruction
-from handvla.actions.layout import CHUNK, HAND_DIM, HUMAN_ACTION_DIM, HUMAN_STATE_DIM
+from handvla.actions.layout import CHUNK, HUMAN_STATE_DIM
 from handvla.actions.normalization import Statistics
 from handvla.actions.trajectory import HandTrajectory, integrate_chunks
-from handvla.actions.unified import pad_actions, pad_human_state
+from handvla.data.records import ModelInputs, Observation
+from handvla.data.transforms import TransformStack, default_stack
 from handvla.inference.limits import MAX_IMAGE_ASPECT, MAX_IMAGE_SIDE, MIN_IMAGE_SIDE
 from handvla.model.action_query import ActionQuery
 
@@ -199,11 +202,14 @@ class Predictor:
         embodiment: Embodiment = XHAND,
         num_ddim_steps: int = 10,
         cfg_scale: float = 5.0,
+        transforms: TransformStack | None = None,
     ):
         self.model = model
-        self.embodiment = embodiment
         self.num_ddim_steps = num_ddim_steps
         self.cfg_scale = cfg_scale
+        if transforms is not None and transforms.unified.embodiment is not None:
+            embodiment = transforms.unified.embodiment  # the model directory names its robot hand
+        self.embodiment = embodiment
         self.human_statistics = statistics if statistics is not None and statistics.kind == "human" else None
         self.robot_statistics = robot_statistics
         if statistics is not None and statistics.kind == "robot" and robot_statistics is None:
@@ -215,6 +221,20 @@ class Predictor:
                     f"robot statistics have {self.robot_statistics.state_mean.size} dims, the "
                     f"{embodiment.name} embodiment {embodiment.dim}"
                 )
+        # one transform stack per kind: the model directory's own for its embodiment, the default
+        # stack (the same steps) for robot statistics given beside it
+        self.transforms: dict[str, TransformStack] = {}
+        if self.human_statistics is not None:
+            self.transforms["human"] = default_stack(self.human_statistics)
+        if self.robot_statistics is not None:
+            self.transforms["robot"] = default_stack(self.robot_statistics, embodiment)
+        if transforms is not None:
+            kind = "human" if transforms.embodiment == HUMAN else "robot"
+            own = self.human_statistics if kind == "human" else self.robot_statistics
+            if transforms.normalize is not None and transforms.normalize.statistics is not own:
+                if own is None or transforms.normalize.statistics.to_json() != own.to_json():
+                    raise InputError("the transforms normalise with other statistics than the predictor's")
+            self.transforms[kind] = transforms
 
     @classmethod
     def from_pretrained(
@@ -235,6 +255,7 @@ class Predictor:
         model = VLA.from_pretrained(directory, device=device, dtype=dtype)
         if isinstance(robot_statistics, (str, Path)):
             robot_statistics = Statistics.load(robot_statistics, kind="robot")
+        kwargs.setdefault("transforms", getattr(model, "transforms", None))
         return cls(model, model.statistics, robot_statistics, **kwargs)
 
     @property
@@ -260,16 +281,9 @@ class Predictor:
     ) -> PreparedObservation:
         """The checked, normalised and padded model query of a raw human observation (arguments as
         `predict_human`), `InputError` naming the first problem."""
-        if self.human_statistics is None:
+        if "human" not in self.transforms:
             raise InputError("this model has no human statistics: it cannot take a 122-d human state")
-        image, instruction, state, state_mask, amask, fov, samples = _checked(
-            image, instruction, state, HUMAN_STATE_DIM, state_mask, action_mask, fov, samples
-        )
-        state212, mask212 = pad_human_state(self.human_statistics.normalize_state(state), state_mask)
-        _, amask192 = pad_actions(None, amask)
-        state212 = state212.astype(np.float32)
-        query = ActionQuery(image, instruction, state212, mask212, amask192, fov, samples, seed=seed)
-        return PreparedObservation("human", query, state, amask)
+        return self._prepare("human", image, instruction, state, state_mask, action_mask, fov, samples, seed)
 
     def prepare_robot(
         self,
@@ -284,20 +298,55 @@ class Predictor:
     ) -> PreparedObservation:
         """The checked model query of a raw robot observation (arguments as `predict_robot`), mapped
         to the human layout, `InputError` naming the first problem."""
-        if self.robot_statistics is None:
+        if "robot" not in self.transforms:
             raise InputError(
                 f"this model has no robot statistics: it cannot take a {self.embodiment.dim}-d "
                 f"{self.embodiment.name} state (give robot statistics)"
             )
-        emb = self.embodiment
+        return self._prepare("robot", image, instruction, state, state_mask, action_mask, fov, samples, seed)
+
+    def observation_inputs(self, kind: Literal["human", "robot"], observation: Observation) -> ModelInputs:
+        """The model inputs of a checked raw ``observation`` through the ``kind``'s transform stack
+        (the stack the datasets apply to training samples)."""
+        return self.transforms[kind](observation)
+
+    def _prepare(
+        self,
+        kind: Literal["human", "robot"],
+        image: Any,
+        instruction: Any,
+        state: Any,
+        state_mask: Any,
+        action_mask: Any,
+        fov: Any,
+        samples: Any,
+        seed: int | None,
+    ) -> PreparedObservation:
+        stack = self.transforms[kind]
         image, instruction, state, state_mask, amask, fov, samples = _checked(
-            image, instruction, state, emb.dim, state_mask, action_mask, fov, samples
+            image, instruction, state, stack.state_dim, state_mask, action_mask, fov, samples
         )
-        state212, mask212 = emb.state_to_human(self.robot_statistics.normalize_state(state), state_mask)
-        _, amask192 = emb.actions_to_human(np.zeros((CHUNK, emb.dim)), amask)
-        state212 = state212.astype(np.float32)
-        query = ActionQuery(image, instruction, state212, mask212, amask192, fov, samples, seed=seed)
-        return PreparedObservation("robot", query, state, amask)
+        observation = Observation(
+            instruction=instruction,
+            current_state=state,
+            current_state_mask=state_mask,
+            fov=fov,
+            image=image,
+            action_mask=amask,
+            embodiment=stack.embodiment,
+        )
+        inputs = self.observation_inputs(kind, observation)
+        query = ActionQuery(
+            inputs.image,
+            inputs.instruction,
+            inputs.state,
+            inputs.state_mask,
+            inputs.action_mask,
+            inputs.fov,
+            samples,
+            seed=seed,
+        )
+        return PreparedObservation(kind, query, state, amask)
 
     def prepare(self, observation: dict[str, Any]) -> PreparedObservation:
         """The model query of a server observation; the state's length picks human (122) or robot (36)."""
@@ -337,14 +386,8 @@ class Predictor:
 
     def _raw_actions(self, prepared: PreparedObservation, normalised: np.ndarray) -> np.ndarray:
         """Normalised model chunks ``[K, 16, 192]`` -> raw chunks of ``prepared``'s kind."""
-        chunks = np.asarray(normalised, dtype=np.float64)[:, :, :HUMAN_ACTION_DIM]
-        if prepared.kind == "human":
-            actions, hand_dim = self.human_statistics.denormalize_action(chunks), HAND_DIM
-        else:
-            emb = self.embodiment
-            actions, hand_dim = self.robot_statistics.denormalize_action(emb.from_human(chunks)), emb.hand_dim
-        dims = np.repeat(prepared.action_mask, hand_dim, axis=-1)
-        return np.where(dims, actions, 0.0).astype(np.float32)
+        stack = self.transforms[prepared.kind]
+        return stack.raw_actions(normalised, prepared.action_mask).astype(np.float32)
 
     def predict_human(
         self,

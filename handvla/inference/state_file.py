@@ -21,13 +21,13 @@ import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
 from handvla.actions.layout import BETA_DIM, HUMAN_STATE_DIM, HUMAN_STATE_HAND_DIM, SIDES
+from handvla.data.transforms import resize_short_side  # noqa: F401 (the inference resize, re-exported)
 from handvla.episodes.errors import EpisodeFileError
 from handvla.episodes.npy_io import decode_episode_bytes
 from handvla.geometry import matrix_to_euler_xyz
 
 #: FoV used when neither the command line nor the state file gives one (documented CLI default).
 DEFAULT_FOV_X_DEG = 60.0
-IMAGE_SHORT_SIDE = 224
 _HAND_KEYS = {"beta": (BETA_DIM,), "hand_pose": (15, 3, 3), "global_orient": (3, 3), "transl": (3,)}
 
 
@@ -133,13 +133,6 @@ def load_image(path: str | Path) -> tuple[Image.Image, tuple[int, int]]:
     except (UnidentifiedImageError, OSError, ValueError) as err:
         raise ImageFileError(f"{path}: not a readable image ({err})") from None
     return out, raw_size
-
-
-def resize_short_side(image: Image.Image, target: int = IMAGE_SHORT_SIDE) -> Image.Image:
-    """Short side to ``target`` px, aspect kept (Lanczos), as the official inference script."""
-    w, h = image.size
-    scale = target / min(w, h)
-    return image.resize((max(1, round(w * scale)), max(1, round(h * scale))), Image.LANCZOS)
 
 
 def fov_from_image(fov_x_deg: float, raw_size: tuple[int, int]) -> np.ndarray:

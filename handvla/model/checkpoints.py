@@ -7,6 +7,8 @@ Our layout::
       config.json         {"format": "handvla-vla", "format_version": 1, "model": VLAConfig}
       model.safetensors   every weight (transformers-5 key layout for the backbone)
       statistics.json     normalisation statistics (official JSON layout)
+      transforms.json     the transform stack from raw observations to model inputs
+                          (`handvla.data.transforms`; absent in directories written before it)
       processor/          tokenizer + image processor (PaliGemmaProcessor.save_pretrained)
       official_config.json  only in an imported model: the release's configs/config.json as it was,
                           which `handvla.model.official_export` starts from when exporting it again
@@ -31,8 +33,11 @@ from safetensors.torch import save_file
 from torch import Tensor
 from transformers import PaliGemmaConfig
 
+from handvla.actions.embodiments import load_embodiment
 from handvla.actions.normalization import Statistics
+from handvla.data.transforms import TransformError, TransformStack, default_stack
 from handvla.episodes.atomic import current_umask, temporary_sibling
+from handvla.file_names import CONFIG_FILE, PROCESSOR_DIR, STATISTICS_FILE, TRANSFORMS_FILE, WEIGHTS_FILE
 from handvla.model.action_expert import (
     PRESETS,
     ActionExpertConfig,
@@ -52,10 +57,6 @@ from handvla.model.vla import VLA, VLAConfig, part_dtype
 
 FORMAT = "handvla-vla"
 FORMAT_VERSION = 1
-CONFIG_FILE = "config.json"
-WEIGHTS_FILE = "model.safetensors"
-STATISTICS_FILE = "statistics.json"
-PROCESSOR_DIR = "processor"
 OFFICIAL_CONFIG_FILE = "official_config.json"
 TIED_KEY = "backbone.lm_head.weight"
 EMBED_KEY = "backbone.model.language_model.embed_tokens.weight"
@@ -88,7 +89,14 @@ def write_model_dir(model: VLA, directory: str | Path) -> Path:
     """Write ``model`` and ``model.statistics`` (when not None) as a self-contained model directory
     (`write_model_files` with the model's own state dict). `VLA.save_pretrained` is the public entry
     point."""
-    return write_model_files(directory, model.config, model.state_dict(), model.processor, model.statistics)
+    return write_model_files(
+        directory,
+        model.config,
+        model.state_dict(),
+        model.processor,
+        model.statistics,
+        transforms=getattr(model, "transforms", None),
+    )
 
 
 def write_model_files(
@@ -98,11 +106,15 @@ def write_model_files(
     processor: Any | None = None,
     statistics: Statistics | None = None,
     official_config: Mapping[str, Any] | None = None,
+    transforms: TransformStack | None = None,
 ) -> Path:
     """Write a model directory from a config and a full state dict, without a model: what FSDP
     training gathers on rank 0 is written as it is. The tied ``lm_head`` is stored once, as the
     embedding table (`read_model_dir` and `load_weights_strict` accept either name).
     ``official_config`` (an imported release's config) is kept as ``official_config.json``.
+    ``transforms`` (the stack the model was trained with; by default the `default_stack` of
+    ``statistics`` and ``config.embodiment``) is written as ``transforms.json`` when there are
+    statistics.
 
     Atomic: everything goes into a hidden sibling directory first, which then replaces ``directory``.
     That directory is created with mode ``0o777`` less the user's umask (not ``tempfile``'s private
@@ -124,6 +136,15 @@ def write_model_files(
             statistics.save(tmp / STATISTICS_FILE)
         if processor is not None:
             processor.save_pretrained(str(tmp / PROCESSOR_DIR))
+        if statistics is not None:
+            if transforms is None:
+                embodiment = None if config.embodiment is None else load_embodiment(config.embodiment)
+                transforms = default_stack(statistics, embodiment)
+            transforms.save(tmp)
+            try:  # what a later load reads: the steps against the statistics just written
+                TransformStack.load(tmp)
+            except TransformError as exc:
+                raise CheckpointError(f"{directory}: the transforms do not fit the statistics ({exc})") from None
         if official_config is not None:
             (tmp / OFFICIAL_CONFIG_FILE).write_text(json.dumps(official_config, indent=1))
         if directory.exists():
@@ -180,6 +201,12 @@ def read_model_dir(
         raise out_of_memory_error(target, f"loading {directory}", exc) from None
     stats_path = directory / STATISTICS_FILE
     model.statistics = Statistics.load(stats_path) if stats_path.is_file() else None
+    # a directory written before transforms.json existed gets none: the predictor then builds the
+    # default stack of its statistics, which is what such a model was trained with
+    try:
+        model.transforms = TransformStack.load(directory) if (directory / TRANSFORMS_FILE).is_file() else None
+    except TransformError as exc:
+        raise CheckpointError(str(exc)) from None
     return model.eval()
 
 

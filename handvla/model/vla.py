@@ -35,6 +35,7 @@ from transformers.initialization import no_init_weights
 from handvla.actions.instruction import parse_instruction
 from handvla.actions.layout import CHUNK, UNIFIED_ACTION_DIM, UNIFIED_STATE_DIM
 from handvla.actions.normalization import Statistics
+from handvla.data.transforms import TransformStack, resize_short_side
 from handvla.model.action_expert import ActionExpert, ActionExpertConfig
 from handvla.model.action_query import ActionQuery
 from handvla.model.backbone import (
@@ -46,7 +47,6 @@ from handvla.model.backbone import (
 )
 from handvla.model.vlm_inputs import collate_vlm, process_sample
 
-OFFICIAL_IMAGE_SHORT_SIDE = 224
 # State-dict name prefixes of the parts kept in float32 whatever the backbone's dtype (module docstring).
 FLOAT32_PARTS = ("act_model.", "fov_encoder.", "cognition_token")
 
@@ -99,13 +99,6 @@ class DiffusionHead(nn.Module):
         self.net = net
 
 
-def resize_short_side(image: Image.Image, target: int = OFFICIAL_IMAGE_SHORT_SIDE) -> Image.Image:
-    """Resize so the short side is ``target`` px, keeping the aspect (Lanczos; official inference)."""
-    w, h = image.size
-    scale = target / min(w, h)
-    return image.resize((max(1, round(w * scale)), max(1, round(h * scale))), Image.LANCZOS)
-
-
 class VLA(nn.Module):
     """The whole model. ``processor`` (tokenizer + image processor) and ``statistics`` (the
     normalisation statistics of its training data, which `save_pretrained` writes beside the weights;
@@ -126,6 +119,7 @@ class VLA(nn.Module):
         self.cognition_token = init_cognition_token(backbone, config.cognition_token_id)
         self.processor = processor
         self.statistics: Statistics | None = None
+        self.transforms: TransformStack | None = None  # handvla.data.transforms, saved beside them
 
     @classmethod
     def from_pretrained(

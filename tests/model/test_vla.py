@@ -57,9 +57,11 @@ def test_save_load_round_trip_is_exact(tiny, tmp_path):
         "config.json",
         "model.safetensors",
         "statistics.json",
+        "transforms.json",
         "processor",
     }
     loaded = VLA.from_pretrained(path)
+    assert loaded.transforms.to_json() == tiny.transforms.to_json()
     assert loaded.statistics.kind == "human"
     np.testing.assert_array_equal(loaded.statistics.state_std, tiny.statistics.state_std)
     assert loaded.backbone.lm_head.weight is loaded.backbone.model.language_model.embed_tokens.weight

@@ -1,0 +1,131 @@
+"""One raw observation through the training dataset and through the predictor gives bit-identical model
+inputs (the transform stack of `handvla.data.transforms` is the only code between a raw record and the
+model on both paths), for the human and the XHand embodiment; a model directory written before
+``transforms.json`` existed still loads and predicts the same chunks."""
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from handvla.actions.embodiments import XHAND
+from handvla.actions.normalization import Statistics
+from handvla.data.augment import AugmentConfig
+from handvla.data.collate import VLACollator
+from handvla.data.datasets import HumanFrameDataset, RobotFrameDataset
+from handvla.data.sources import open_sources
+from handvla.data.synthetic_robot import write_synthetic_tele_episode
+from handvla.episodes.dataset_dir import DatasetDir, DatasetInfo, VideoSource
+from handvla.episodes.frame_index import build_frame_index
+from handvla.episodes.synthetic import make_synthetic_episode
+from handvla.file_names import STATISTICS_FILE, TRANSFORMS_FILE
+from handvla.inference.predictor import Predictor
+from handvla.model.vla import VLA
+from handvla.video.writer import write_video
+
+
+def _random_statistics(state_dim, action_dim, seed):
+    rng = np.random.default_rng(seed)
+    return Statistics(
+        rng.normal(size=state_dim),
+        rng.uniform(0.2, 2.0, state_dim),
+        rng.normal(size=action_dim),
+        rng.uniform(0.2, 2.0, action_dim),
+        dataset_name="random",
+    )
+
+
+def _model_dir(tiny_model_dir, out, statistics, embodiment=None):
+    """The tiny model with ``statistics`` (and a robot hand), saved as a fresh model directory."""
+    model = VLA.from_pretrained(tiny_model_dir)
+    model.statistics = statistics
+    model.transforms = None  # the default stack of these statistics and this hand is written
+    model.config.embodiment = embodiment
+    return model.save_pretrained(out)
+
+
+def _textured_frames(n, shape, seed):
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (*shape, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def _human_source(root):
+    dataset = DatasetDir.create(root, DatasetInfo(name="gen", videos=VideoSource("videos", "{video_name}.mp4")))
+    (root / "videos").mkdir()
+    episode = make_synthetic_episode(12, seed=3, image_size=(96, 128)).replace(video_name="vid0")
+    frames = _textured_frames(int(episode.video_decode_frame.max()) + 1, (96, 128), 0)
+    write_video(root / "videos" / "vid0.mp4", frames, fps=10)
+    dataset.write_episode(episode, 0)
+    build_frame_index(root)
+    (source,) = open_sources(root)
+    return source
+
+
+def _assert_same_model_inputs(model, item, prepared):
+    """The collated training batch of ``item`` and what the model makes of the predictor's query."""
+    batch = VLACollator(model.processor)([item])
+    query = prepared.query
+    served = model.encode_observation(query.image, query.instruction)
+    for key in ("pixel_values", "input_ids", "attention_mask"):
+        assert torch.equal(batch[key], served[key]), key
+    np.testing.assert_array_equal(batch["current_state"][0].numpy(), query.state)
+    np.testing.assert_array_equal(batch["current_state_mask"][0].numpy(), query.state_mask)
+    np.testing.assert_array_equal(batch["action_masks"][0].numpy(), query.action_mask)
+    np.testing.assert_array_equal(batch["fov"][0].numpy(), query.fov)
+    assert query.state.dtype == batch["current_state"].numpy().dtype == np.float32
+    assert query.state_mask.any() and query.action_mask.any()
+
+
+@pytest.mark.parametrize("augment", [None, AugmentConfig()], ids=["plain", "augmented"])
+def test_human_dataset_and_predictor_give_identical_model_inputs(tmp_path, tiny_model_dir, augment):
+    directory = _model_dir(tiny_model_dir, tmp_path / "model", _random_statistics(122, 102, 1))
+    predictor = Predictor.from_pretrained(directory, num_ddim_steps=2)
+    assert predictor.transforms["human"] is predictor.model.transforms  # the directory's own stack
+    source = _human_source(tmp_path / "data")
+    # the trainer builds its datasets from the statistics file, not from the predictor's stack
+    ds = HumanFrameDataset(source, Statistics.load(directory / STATISTICS_FILE), augment, seed=5)
+    for index in (0, len(ds) - 1):
+        raw = ds.raw(index)
+        assert raw.image is not None and raw.embodiment == "human"
+        prepared = predictor.prepare_human(
+            raw.image, raw.instruction, raw.current_state, raw.current_state_mask, raw.action_mask, raw.fov
+        )
+        _assert_same_model_inputs(predictor.model, ds[index], prepared)
+
+
+def test_xhand_dataset_and_predictor_give_identical_model_inputs(tmp_path, tiny_model_dir):
+    directory = _model_dir(tiny_model_dir, tmp_path / "model", _random_statistics(36, 36, 2), "xhand")
+    predictor = Predictor.from_pretrained(directory, num_ddim_steps=2)
+    assert predictor.transforms["robot"].embodiment == "xhand" and "human" not in predictor.transforms
+    episode = tmp_path / "ep.h5"
+    write_synthetic_tele_episode(episode, T=24, has_left=True)
+    write_video(episode.with_suffix(".mp4"), _textured_frames(24, (120, 160), 1), fps=30)
+    ds = RobotFrameDataset([episode], Statistics.load(directory / STATISTICS_FILE), XHAND)
+    for index in (0, 19, len(ds) - 1):  # frame 20 is masked: windows that reach it lose steps
+        raw = ds.raw(index)
+        assert raw.embodiment == "xhand"
+        prepared = predictor.prepare_robot(
+            raw.image, raw.instruction, raw.current_state, raw.current_state_mask, raw.action_mask, raw.fov
+        )
+        _assert_same_model_inputs(predictor.model, ds[index], prepared)
+
+
+def test_a_model_directory_without_transforms_loads_and_predicts_the_same(tmp_path, tiny_model_dir):
+    directory = _model_dir(tiny_model_dir, tmp_path / "new", _random_statistics(122, 102, 4))
+    assert (directory / TRANSFORMS_FILE).is_file()
+    old = tmp_path / "old"
+    shutil.copytree(directory, old)
+    (old / TRANSFORMS_FILE).unlink()  # the layout before this file existed
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (120, 200, 3), dtype=np.uint8)
+    state = rng.normal(size=122)
+    args = (image, "Left hand: Hold the pan. Right hand: Stir.", state, [True, True])
+    chunks = []
+    for d in (directory, old):
+        predictor = Predictor.from_pretrained(d, num_ddim_steps=2)
+        assert (predictor.model.transforms is None) == (d == old)
+        pred = predictor.predict_human(*args, fov=np.array([1.1, 0.7], np.float32), samples=2, seed=3)
+        chunks.append(pred.actions)
+    assert chunks[0].shape == (2, 16, 102) and np.abs(chunks[0]).sum() > 0
+    np.testing.assert_array_equal(chunks[0], chunks[1])
