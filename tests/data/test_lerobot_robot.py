@@ -29,6 +29,7 @@ from handvla.data.lerobot.layout import LeRobotFormatError
 from handvla.data.lerobot.robot import LeRobotFrameDataset, LeRobotRobotData, MappingError
 from handvla.data.robot_sample import read_tele_episode, robot_sample
 from handvla.data.statistics import finish_robot, tele_episode_sums
+from handvla.data.transforms import TransformError, default_stack
 from handvla.model import VLA
 from handvla.train.config import load_config
 from handvla.train.data import DataSpec, parse_data_arg
@@ -77,6 +78,10 @@ def _check_against_teledata(data: LeRobotRobotData, tele):
             i += 1
     item = dataset[0]
     assert item["actions"].shape == (16, 192) and item["current_state"].shape == (212,)
+    given = LeRobotFrameDataset(data, data.episode_ids[:1], stats, transforms=default_stack(stats, XHAND))
+    np.testing.assert_array_equal(given[0]["actions"], item["actions"])
+    with pytest.raises(TransformError, match="human transforms given to a xhand dataset"):
+        LeRobotFrameDataset(data, data.episode_ids, stats, transforms=default_stack(None, None))
 
 
 def test_lerobot_samples_are_the_teledata_samples(tmp_path):

@@ -49,7 +49,7 @@ from handvla.data.lerobot.reader import LeRobotReader
 from handvla.data.records import Sample
 from handvla.data.robot_sample import XHAND_JOINTS, RobotHandTrack, TeleEpisode, robot_sample
 from handvla.data.statistics import finish_robot, tele_episode_sums
-from handvla.data.transforms import default_stack
+from handvla.data.transforms import TransformError, TransformStack, default_stack
 from handvla.geometry import (
     axis_angle_to_matrix,
     euler_xyz_to_matrix,
@@ -403,7 +403,8 @@ class LeRobotRobotData:
 
 class LeRobotFrameDataset(Dataset):
     """Every frame but the last of the LeRobot episodes ``episode_ids``, as TeleData samples mapped onto
-    the human layout through the transform stack (no augmentation, as robot data)."""
+    the human layout through the transform stack (``transforms``; by default normalisation with
+    ``statistics``, the embodiment mapping and the image resize; no augmentation, as robot data)."""
 
     def __init__(
         self,
@@ -412,10 +413,17 @@ class LeRobotFrameDataset(Dataset):
         statistics: Statistics,
         load_images: bool = True,
         name: str = "lerobot",
+        transforms: TransformStack | None = None,
     ):
-        statistics.expect("robot")
         self.data = data
-        self.transforms = default_stack(statistics, data.embodiment)
+        if transforms is None:
+            statistics.expect("robot")
+            transforms = default_stack(statistics, data.embodiment)
+        elif transforms.embodiment != data.embodiment.name:
+            raise TransformError(
+                f"{transforms.embodiment} transforms given to a {data.embodiment.name} dataset"
+            )
+        self.transforms = transforms
         self.load_images = load_images
         self.name = name
         self.episodes = [data.episode(e) for e in episode_ids]
