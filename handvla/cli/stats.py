@@ -23,9 +23,17 @@ def stats_compute(
     subsample: Annotated[
         float, typer.Option(help="Fraction of the episodes of each dataset, a seeded subset (1: all).")
     ] = 1.0,
+    virtual_camera: Annotated[
+        bool,
+        typer.Option(
+            help="See each sample through a random training virtual camera first, as the official "
+            "statistics (several times slower; --no-virtual-camera leaves the camera rotations out)."
+        ),
+    ] = True,
 ) -> None:
-    """Per-hand mean / std of actions and states over every sample (flips in expectation), streamed
-    episode by episode over ``--workers`` processes."""
+    """Per-hand mean / std of actions and states over every sample (flips in expectation, the
+    training virtual camera unless --no-virtual-camera), streamed episode by episode over
+    ``--workers`` processes."""
     from handvla.actions.normalization import combine_statistics
     from handvla.data.sources import open_sources
     from handvla.data.statistics import source_statistics
@@ -33,7 +41,10 @@ def stats_compute(
     with clean_errors():
         sources = open_sources(dataset)
         per_source = [
-            source_statistics(source, fraction=subsample, seed=seed, workers=workers) for source in sources
+            source_statistics(
+                source, fraction=subsample, seed=seed, workers=workers, virtual_camera=virtual_camera
+            )
+            for source in sources
         ]
         if len(per_source) == 1:
             stats = per_source[0]

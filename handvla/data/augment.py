@@ -19,6 +19,7 @@ from handvla.data.color import color_jitter
 from handvla.data.human_sample import HumanSample, human_sample
 from handvla.data.label_transform import transform_sample_labels
 from handvla.data.virtual_camera import (
+    VirtualCamera,
     VirtualCameraConfig,
     palm_trajectory,
     sample_virtual_camera,
@@ -45,17 +46,13 @@ def centre_crop(sample: HumanSample) -> HumanSample:
     """The official fallback view of ``sample``: the centred square of the short side of its image
     (of ``2cy x 2cx`` when it has none), the principal point at the square's centre, the focal and the
     labels unchanged; ``augment_fallback`` set."""
-    K = np.asarray(sample.intrinsics, dtype=np.float64)
-    if sample.image is not None:
-        height, width = sample.image.shape[:2]
-    else:
-        height, width = round(2 * K[1, 2]), round(2 * K[0, 2])
+    K = np.array(sample.intrinsics, dtype=np.float64)
+    height, width = frame_size(sample)
     side = min(height, width)
     y0, x0 = (height - side) // 2, (width - side) // 2
     image = None
     if sample.image is not None:
         image = np.ascontiguousarray(sample.image[y0 : y0 + side, x0 : x0 + side])
-    K = K.copy()
     K[0, 2] = K[1, 2] = side / 2.0
     return replace(
         sample,
@@ -66,22 +63,37 @@ def centre_crop(sample: HumanSample) -> HumanSample:
     )
 
 
-def _virtual_view(
-    sample: HumanSample, trajectory_cam: np.ndarray, rng: np.random.Generator, config: AugmentConfig
-) -> HumanSample:
-    """``sample`` through a random virtual camera (labels, intrinsics, FoV, image, colour jitter);
-    raises one of `CAMERA_FAILURES` when the camera cannot be made."""
-    if sample.image is not None:
-        image_size = sample.image.shape[:2]
-    else:
-        image_size = (round(2 * sample.intrinsics[1, 2]), round(2 * sample.intrinsics[0, 2]))
-    camera = sample_virtual_camera(sample.intrinsics, image_size, trajectory_cam, rng, config.camera)
+def draw_camera(
+    K: np.ndarray,
+    image_size: tuple[int, int],
+    trajectory_cam: np.ndarray,
+    rng: np.random.Generator,
+    config: VirtualCameraConfig,
+) -> VirtualCamera:
+    """`sample_virtual_camera`, checked: raises one of `CAMERA_FAILURES` when the draw fails or its
+    camera is not finite or has a non-positive focal (the caller then takes the `centre_crop`)."""
+    camera = sample_virtual_camera(K, image_size, trajectory_cam, rng, config)
     if not (np.all(np.isfinite(camera.K)) and np.all(np.isfinite(camera.R_final))):
         raise ValueError("the sampled virtual camera is not finite")
     if camera.K[0, 0] <= 0 or camera.K[1, 1] <= 0:
         raise ValueError(
             f"the sampled virtual camera has a non-positive focal {camera.K[0, 0], camera.K[1, 1]}"
         )
+    return camera
+
+
+def frame_size(sample: HumanSample) -> tuple[int, int]:
+    """``(height, width)`` of the sample's image, or of its ``2cy x 2cx`` frame when it has none."""
+    if sample.image is not None:
+        return sample.image.shape[:2]
+    return round(2 * sample.intrinsics[1, 2]), round(2 * sample.intrinsics[0, 2])
+
+
+def _virtual_view(
+    sample: HumanSample, trajectory_cam: np.ndarray, rng: np.random.Generator, config: AugmentConfig
+) -> HumanSample:
+    """``sample`` through a random virtual camera (labels, intrinsics, FoV, image, colour jitter)."""
+    camera = draw_camera(sample.intrinsics, frame_size(sample), trajectory_cam, rng, config.camera)
     out = transform_sample_labels(sample, camera.R_final, camera.flipped)
     image = None
     if sample.image is not None:

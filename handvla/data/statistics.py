@@ -6,8 +6,17 @@ statistics come out nearly mirror-symmetric; we take its expectation exactly ins
 counts once as it is and once mirrored; an episode's labels are computed for all its frames at once
 (`handvla.actions.human.first_step_labels`). The mirror is linear on the stored vectors
 (`handvla.data.label_transform.flip_signs`), so the mirrored half is the episode's sums with the hands
-exchanged and signs applied, not a second pass. (The official run also applies the random virtual
-camera; its rotations average out over a large dataset and are not reproduced here.)
+exchanged and signs applied, not a second pass.
+
+Virtual camera (``virtual_camera=True``, the default, as the official computation, which always
+augments): every sample is first seen through a random virtual camera drawn as in training
+(`handvla.data.augment.draw_camera`, the official parameters, the frame ``2cy x 2cx`` of the
+annotation's intrinsics), its labels re-expressed in that camera (translations ``R t``, wrist
+rotations ``R R_cam``, step rotations ``R ΔR Rᵀ``, fingers unchanged); the camera's own flip draw is
+replaced by the exact expectation above. A sample whose camera fails counts unrotated and unmirrored,
+as the training fallback never flips. Each camera costs far more than a sample's labels, so this mode
+is several times slower; ``virtual_camera=False`` skips it (the camera's rotations then are missing
+from the statistics; the difference is measured by ``benchmarks/statistics.py``).
 
 Scale: each episode gives partial sums (count, Σx, Σx² per hand; `StatisticsAccumulator`), which merge
 into the statistics of the whole. Episodes are grouped into fixed blocks of `BLOCK_EPISODES` in the
@@ -36,15 +45,18 @@ from typing import Literal
 import numpy as np
 from tqdm import tqdm
 
-from handvla.actions.human import first_step_labels
-from handvla.actions.layout import HAND_DIM, HUMAN_STATE_HAND_DIM, SIDES, XHAND_HAND_DIM
+from handvla.actions.human import HumanLabels, first_step_labels
+from handvla.actions.layout import HAND_DIM, HUMAN_STATE_HAND_DIM, ROT, SIDES, TRANSL, XHAND_HAND_DIM
 from handvla.actions.normalization import Statistics, StatisticsAccumulator
+from handvla.data.augment import CAMERA_FAILURES, draw_camera
 from handvla.data.human_sample import HumanSample, episode_hands, sample_captions
 from handvla.data.label_transform import flip_signs
 from handvla.data.robot_sample import TeleEpisode, read_tele_episode, robot_sample
 from handvla.data.sources import EpisodeSource
+from handvla.data.virtual_camera import MIRROR_X, VirtualCameraConfig, palm_trajectory
 from handvla.episodes.npy_io import read_episode
 from handvla.episodes.records import Episode
+from handvla.geometry import euler_xyz_to_matrix, matrix_to_euler_xyz
 
 BLOCK_EPISODES = 64
 MIRROR_SIGNS = {"action": flip_signs(HAND_DIM), "state": flip_signs(HUMAN_STATE_HAND_DIM)}
@@ -63,29 +75,87 @@ def add_sample(acc: StatisticsAccumulator, sample: HumanSample) -> None:
             )
 
 
+def frame_camera(
+    episode: Episode, frame: int, rng: np.random.Generator, config: VirtualCameraConfig
+) -> np.ndarray | None:
+    """The unflipped rotation ``(3, 3)`` of a virtual camera for observation ``frame``, drawn as in
+    training without an image (the ``2cy x 2cx`` frame); None when the draw fails."""
+    K = np.asarray(episode.intrinsics, dtype=np.float64)
+    size = (round(2 * K[1, 2]), round(2 * K[0, 2]))
+    trajectory = palm_trajectory(episode.main_hand.joints_worldspace[frame:], episode.extrinsics[frame])
+    try:
+        camera = draw_camera(K, size, trajectory, rng, config)
+    except CAMERA_FAILURES:
+        return None
+    return MIRROR_X @ camera.R_final if camera.flipped else camera.R_final
+
+
+def rotate_first_steps(labels: HumanLabels, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First-step actions ``(n, 102)`` and states ``(n, 122)`` of ``labels`` in per-sample cameras
+    ``x' = R[k] x`` (``R`` ``(n, 3, 3)``, no flip): the per-sample rule of
+    `handvla.data.label_transform.transform_hand_blocks`, for all samples at once."""
+    actions, state = labels.actions.copy(), labels.state.copy()
+    Rt = np.swapaxes(R, -1, -2)
+    for i in range(len(SIDES)):
+        a = actions[:, i * HAND_DIM : (i + 1) * HAND_DIM]
+        a[:, TRANSL] = np.einsum("nij,nj->ni", R, a[:, TRANSL])
+        a[:, ROT] = matrix_to_euler_xyz(R @ euler_xyz_to_matrix(a[:, ROT]) @ Rt)
+        s = state[:, i * HUMAN_STATE_HAND_DIM : (i + 1) * HUMAN_STATE_HAND_DIM]
+        s[:, TRANSL] = np.einsum("nij,nj->ni", R, s[:, TRANSL])
+        s[:, ROT] = matrix_to_euler_xyz(R @ euler_xyz_to_matrix(s[:, ROT]))
+    return actions, state
+
+
+def _add_rows(
+    acc: StatisticsAccumulator, actions: np.ndarray, states: np.ndarray, labels: HumanLabels, rows: np.ndarray
+) -> None:
+    for i, side in enumerate(SIDES):
+        a = actions[rows, i * HAND_DIM : (i + 1) * HAND_DIM]
+        s = states[rows, i * HUMAN_STATE_HAND_DIM : (i + 1) * HUMAN_STATE_HAND_DIM]
+        acc.add("action", side, a[labels.action_mask[rows, i]])
+        acc.add("state", side, s[labels.state_mask[rows, i]])
+
+
 def human_episode_sums(
-    episode: Episode, frames: np.ndarray, seed: int, position: int
+    episode: Episode,
+    frames: np.ndarray,
+    seed: int,
+    position: int,
+    camera: VirtualCameraConfig | None = None,
 ) -> StatisticsAccumulator:
     """Sums of the samples at ``frames`` of ``episode`` and of their mirror images: the labels of every
     frame in one batch (`first_step_labels`), the same as the per-sample path (`human_sample` with
     ``chunk=1``). The caption draws (which only decide the other hand's window range when its captions
-    overlap) come, frame by frame as in `human_sample`, from a generator seeded by ``(seed,
-    position)``, ``position`` being the episode's place in its dataset."""
+    overlap) and, with ``camera``, each frame's virtual camera come, frame by frame as in training,
+    from a generator seeded by ``(seed, position)``, ``position`` being the episode's place in its
+    dataset."""
     rng = np.random.default_rng([seed, position])
     frames = np.asarray(frames, dtype=np.int64)
-    per_frame = [sample_captions(episode, int(frame), rng)[1] for frame in frames]
+    per_frame = []
+    rotations, failed = np.tile(np.eye(3), (len(frames), 1, 1)), np.zeros(len(frames), dtype=bool)
+    for i, frame in enumerate(frames):
+        per_frame.append(sample_captions(episode, int(frame), rng)[1])
+        if camera is not None:
+            R = frame_camera(episode, int(frame), rng, camera)
+            if R is None:
+                failed[i] = True
+            else:
+                rotations[i] = R
     ranges = {
         side: tuple(np.array([r[side][k] for r in per_frame], dtype=np.int64) for k in (0, 1))
         for side in SIDES
     }
     labels = first_step_labels(frames, episode.extrinsics, episode_hands(episode), ranges)
     acc = StatisticsAccumulator()
-    for i, side in enumerate(SIDES):
-        actions = labels.actions[:, i * HAND_DIM : (i + 1) * HAND_DIM]
-        states = labels.state[:, i * HUMAN_STATE_HAND_DIM : (i + 1) * HUMAN_STATE_HAND_DIM]
-        acc.add("action", side, actions[labels.action_mask[:, i]])
-        acc.add("state", side, states[labels.state_mask[:, i]])
+    if camera is None:
+        _add_rows(acc, labels.actions, labels.state, labels, np.arange(len(frames)))
+        acc.merge(acc.mirrored(MIRROR_SIGNS))
+        return acc
+    actions, states = rotate_first_steps(labels, rotations)
+    _add_rows(acc, actions, states, labels, np.flatnonzero(~failed))
     acc.merge(acc.mirrored(MIRROR_SIGNS))
+    for _ in range(2):  # a fallback sample is never flipped: it counts twice as it is
+        _add_rows(acc, labels.actions, labels.state, labels, np.flatnonzero(failed))
     return acc
 
 
@@ -205,13 +275,17 @@ def _empty(kind: Kind) -> StatisticsAccumulator:
     return StatisticsAccumulator(XHAND_HAND_DIM, XHAND_HAND_DIM)
 
 
-def _block_sums(kind: Kind, seed: int, tasks: Sequence[EpisodeTask]) -> tuple[StatisticsAccumulator, int]:
+def _block_sums(
+    kind: Kind, seed: int, tasks: Sequence[EpisodeTask], virtual_camera: bool
+) -> tuple[StatisticsAccumulator, int]:
     """Merged sums of consecutive episodes and their sample count (run in a worker process)."""
+    camera = VirtualCameraConfig() if virtual_camera else None
     total = _empty(kind)
     samples = 0
     for task in tasks:
         if kind == "human":
-            total.merge(human_episode_sums(read_episode(task.path), task.frames, seed, task.position))
+            episode = read_episode(task.path)
+            total.merge(human_episode_sums(episode, task.frames, seed, task.position, camera))
             samples += len(task.frames)
         else:
             episode = read_tele_episode(task.path)
@@ -221,26 +295,35 @@ def _block_sums(kind: Kind, seed: int, tasks: Sequence[EpisodeTask]) -> tuple[St
 
 
 def _block_results(
-    kind: Kind, seed: int, tasks: Sequence[EpisodeTask], blocks: Sequence[range], workers: int
+    kind: Kind,
+    seed: int,
+    tasks: Sequence[EpisodeTask],
+    blocks: Sequence[range],
+    workers: int,
+    virtual_camera: bool,
 ) -> Iterator[tuple[StatisticsAccumulator, int]]:
     """`_block_sums` of each block of ``tasks`` (positions ``blocks``), in order, from ``workers``
     processes (``<= 1``: this process); a block's tasks are made when it is submitted, at most two
     blocks per worker in flight (bounded memory in the parent)."""
     if min(workers, len(blocks)) <= 1:
         for block in blocks:
-            yield _block_sums(kind, seed, tasks[block.start : block.stop])
+            yield _block_sums(kind, seed, tasks[block.start : block.stop], virtual_camera)
         return
     # spawn: a forked child of a process that has initialised CUDA or decoded video is unsafe
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         queue = iter(blocks)
         pending: deque[Future] = deque()
         for block in itertools.islice(queue, 2 * workers):
-            pending.append(pool.submit(_block_sums, kind, seed, tasks[block.start : block.stop]))
+            pending.append(
+                pool.submit(_block_sums, kind, seed, tasks[block.start : block.stop], virtual_camera)
+            )
         while pending:
             result = pending.popleft().result()
             block = next(queue, None)
             if block is not None:
-                pending.append(pool.submit(_block_sums, kind, seed, tasks[block.start : block.stop]))
+                pending.append(
+                    pool.submit(_block_sums, kind, seed, tasks[block.start : block.stop], virtual_camera)
+                )
             yield result
 
 
@@ -253,19 +336,23 @@ def accumulate(
     world_size: int = 1,
     gather: Gather | None = None,
     desc: str = "statistics",
+    virtual_camera: bool = True,
 ) -> tuple[StatisticsAccumulator, int]:
     """Merged sums of ``tasks`` and their sample count, over ``workers`` processes. Under several
     ranks, rank ``r`` takes the ``r``-th contiguous share of the blocks and ``gather`` (every rank's
     object, in rank order, e.g. ``torch.distributed.all_gather_object``) shares the per-rank sums, so
     every rank returns the same result (bit-identical for any ``workers``; for another number of ranks
     the additions are grouped differently, equal up to rounding). Memory: one accumulator per block in
-    flight, whatever the number of episodes."""
+    flight, whatever the number of episodes. ``virtual_camera``: human samples are seen through the
+    training virtual camera first (see the module docstring; robot samples never are)."""
     blocks = [range(i, min(i + BLOCK_EPISODES, len(tasks))) for i in range(0, len(tasks), BLOCK_EPISODES)]
     share = -(-len(blocks) // world_size)
     mine = blocks[rank * share : (rank + 1) * share]
     total, samples = _empty(kind), 0
     with tqdm(total=sum(map(len, mine)), desc=desc, unit="episode", disable=rank != 0) as progress:
-        for block, (acc, n) in zip(mine, _block_results(kind, seed, tasks, mine, workers), strict=True):
+        for block, (acc, n) in zip(
+            mine, _block_results(kind, seed, tasks, mine, workers, virtual_camera), strict=True
+        ):
             total.merge(acc)
             samples += n
             progress.update(len(block))
@@ -285,16 +372,19 @@ def human_statistics(
     dataset_name: str,
     seed: int = 0,
     total: int | None = None,
+    virtual_camera: bool = True,
 ) -> Statistics:
     """Statistics over in-memory ``(episode, sample frames)`` pairs, with the flip in expectation
-    (the episodes are consumed one at a time; `accumulate` is the parallel path over files)."""
+    and, with ``virtual_camera``, the training virtual camera (the episodes are consumed one at a
+    time; `accumulate` is the parallel path over files)."""
+    camera = VirtualCameraConfig() if virtual_camera else None
     acc = StatisticsAccumulator()
     num_traj = 0
     for position, (episode, frames) in enumerate(
         tqdm(episodes, total=total, desc=f"statistics {dataset_name}", unit="episode")
     ):
         num_traj += 1
-        acc.merge(human_episode_sums(episode, frames, seed, position))
+        acc.merge(human_episode_sums(episode, frames, seed, position, camera))
     return acc.finish(dataset_name, num_traj=num_traj)
 
 
@@ -307,10 +397,19 @@ def source_statistics(
     rank: int = 0,
     world_size: int = 1,
     gather: Gather | None = None,
+    virtual_camera: bool = True,
 ) -> Statistics:
     """Statistics of one human source's episodes (minus ``exclude``; see the module docstring)."""
     tasks = human_tasks(source, exclude, fraction, seed)
     acc, _ = accumulate(
-        tasks, "human", seed, workers, rank, world_size, gather, desc=f"statistics {source.name}"
+        tasks,
+        "human",
+        seed,
+        workers,
+        rank,
+        world_size,
+        gather,
+        desc=f"statistics {source.name}",
+        virtual_camera=virtual_camera,
     )
     return acc.finish(source.name, num_traj=len(tasks))

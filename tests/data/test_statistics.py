@@ -7,8 +7,10 @@ import pytest
 from handvla.actions.human import first_step_labels, human_labels
 from handvla.actions.layout import XHAND_HAND_DIM
 from handvla.actions.normalization import StatisticsAccumulator
+from handvla.data import statistics as statistics_module
+from handvla.data.augment import CAMERA_FAILURES, draw_camera
 from handvla.data.human_sample import episode_hands, human_sample
-from handvla.data.label_transform import flip_sample
+from handvla.data.label_transform import flip_sample, transform_sample_labels
 from handvla.data.robot_sample import read_tele_episode, robot_sample
 from handvla.data.sources import open_sources
 from handvla.data.statistics import (
@@ -21,6 +23,7 @@ from handvla.data.statistics import (
     source_statistics,
 )
 from handvla.data.synthetic_robot import write_synthetic_tele_episode
+from handvla.data.virtual_camera import MIRROR_X, VirtualCameraConfig, palm_trajectory
 from handvla.episodes.dataset_dir import DatasetDir, DatasetInfo, VideoSource
 from handvla.episodes.frame_index import build_frame_index
 from handvla.episodes.synthetic import make_synthetic_episode
@@ -74,7 +77,7 @@ def _assert_equal(a, b):
 def test_streamed_statistics_equal_the_per_sample_computation(tmp_path):
     source = _dataset(tmp_path / "d", 12)
     exclude = {str(source.index.index_to_episode_id[3])}
-    streamed = source_statistics(source, exclude)
+    streamed = source_statistics(source, exclude, virtual_camera=False)
     _assert_equal(streamed, _reference(source, exclude))
     assert streamed.num_traj == 11
     # the mirrored half makes left and right mirror images: x translation and two Euler angles flip sign
@@ -91,14 +94,67 @@ def test_streamed_statistics_equal_the_per_sample_computation_on_the_example_cli
     path = example_episode_path
     (tmp_path / "ex" / path.name).symlink_to(path)
     (source,) = open_sources(tmp_path / "ex")
-    _assert_equal(source_statistics(source), _reference(source))
+    _assert_equal(source_statistics(source, virtual_camera=False), _reference(source))
+
+
+def _failing_every(n, draw):
+    """``draw`` failing (before any draw) on every ``n``-th call, as a failed camera would."""
+    calls = [0]
+
+    def wrapped(*args, **kwargs):
+        calls[0] += 1
+        if calls[0] % n == 0:
+            raise ValueError("forced failure")
+        return draw(*args, **kwargs)
+
+    return wrapped
+
+
+def _camera_reference(source, draw):
+    """Per sample, as in training: captions, then a virtual camera (`draw`), the labels through
+    `transform_sample_labels` unflipped and flipped (the flip in expectation); a failed camera: the
+    sample as it is, twice."""
+    acc = StatisticsAccumulator()
+    pairs, ids = source.index.index_frame_pair, source.index.index_to_episode_id
+    for position, e in enumerate(np.unique(pairs[:, 0])):
+        rng = np.random.default_rng([0, position])
+        episode = source.episode(str(ids[e]))
+        K = episode.intrinsics
+        size = (round(2 * K[1, 2]), round(2 * K[0, 2]))
+        for frame in pairs[pairs[:, 0] == e, 1]:
+            sample = human_sample(episode, int(frame), rng, chunk=1)
+            trajectory = palm_trajectory(
+                episode.main_hand.joints_worldspace[frame:], episode.extrinsics[frame]
+            )
+            try:
+                camera = draw(K, size, trajectory, rng, VirtualCameraConfig())
+            except CAMERA_FAILURES:
+                add_sample(acc, sample)
+                add_sample(acc, sample)
+                continue
+            R = MIRROR_X @ camera.R_final if camera.flipped else camera.R_final
+            add_sample(acc, transform_sample_labels(sample, R, False))
+            add_sample(acc, transform_sample_labels(sample, MIRROR_X @ R, True))
+    return acc.finish(source.name)
+
+
+def test_virtual_camera_statistics_equal_the_per_sample_training_path(tmp_path, monkeypatch):
+    source = _dataset(tmp_path / "d", 4)
+    with_camera = source_statistics(source)  # the default, as the official
+    _assert_equal(with_camera, _camera_reference(source, draw_camera))
+    plain = source_statistics(source, virtual_camera=False)
+    assert np.abs(with_camera.state_mean - plain.state_mean).max() > 1e-2  # the cameras do move labels
+    # failed cameras count as the unrotated, unflipped sample
+    monkeypatch.setattr(statistics_module, "draw_camera", _failing_every(3, draw_camera))
+    _assert_equal(source_statistics(source), _camera_reference(source, _failing_every(3, draw_camera)))
 
 
 def test_blocks_merge_identically_over_workers_and_ranks(tmp_path):
     source = _dataset(tmp_path / "d", 2 * BLOCK_EPISODES + 5)
     tasks = human_tasks(source)
-    single, n_single = accumulate(tasks, "human")
-    pooled, n_pooled = accumulate(tasks, "human", workers=2)
+    # without the virtual camera, to keep it quick (the camera draws are seeded per episode as well)
+    single, n_single = accumulate(tasks, "human", virtual_camera=False)
+    pooled, n_pooled = accumulate(tasks, "human", workers=2, virtual_camera=False)
     assert n_single == n_pooled == len(source)
 
     # three ranks simulated: each computes its share (caught at the gather), then the gather hands
@@ -114,9 +170,11 @@ def test_blocks_merge_identically_over_workers_and_ranks(tmp_path):
 
     for rank in range(3):
         with pytest.raises(Gathered):
-            accumulate(tasks, "human", rank=rank, world_size=3, gather=capture)
+            accumulate(tasks, "human", rank=rank, world_size=3, gather=capture, virtual_camera=False)
     assert len(parts) == 3 and all(n > 0 for _, n in parts)  # three contiguous shares of the 3 blocks
-    ranked, n_ranked = accumulate(tasks, "human", rank=1, world_size=3, gather=lambda obj: parts)
+    ranked, n_ranked = accumulate(
+        tasks, "human", rank=1, world_size=3, gather=lambda obj: parts, virtual_camera=False
+    )
     assert n_ranked == len(source)
     a, b, c = (x.finish("gen") for x in (single, pooled, ranked))
     for name in ("state_mean", "state_std", "action_mean", "action_std"):
