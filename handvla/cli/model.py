@@ -54,9 +54,10 @@ def model_import_official(
 @app.command("export-official")
 def model_export_official(
     model_dir: Annotated[
-        Path, typer.Argument(help="A model directory (model init / import-official / train).")
+        Path,
+        typer.Argument(metavar="MODEL_DIR", help="A model directory (model init / import-official / train)."),
     ],
-    out: Annotated[Path, typer.Argument(help="The release directory to write.")],
+    out: Annotated[Path, typer.Argument(metavar="OUT", help="The release directory to write.")],
     vlm: Annotated[
         str | None,
         typer.Option(
