@@ -117,7 +117,12 @@ def execute(
         float, typer.Option(help="Seconds to wait for the server (connect, each reply).")
     ] = 60.0,
 ) -> None:
-    """Run the chunk executor against a policy server through a robot driver."""
+    """Run the chunk executor against a policy server through a robot driver.
+
+    The driver is built as CLASS(**kwargs) from the repeated --driver-arg KEY=VALUE (VALUE read as
+    JSON when it parses, else as text), e.g. --driver handvla.inference.sim_driver:SimulatedHand
+    --driver-arg embodiment=xhand --driver-arg log=run.npz.
+    """
     from websockets.exceptions import ConnectionClosed
 
     from handvla.actions.embodiments import XHAND
