@@ -27,7 +27,7 @@ def retarget(
     method: Annotated[
         str | None,
         typer.Option(
-            help="dexpilot, vector or angle (the paper's angle matching); default: the config's type."
+            help="dexpilot, vector, angle (the paper's angle matching) or position; default: the config's."
         ),
     ] = None,
     side: Annotated[

@@ -1,12 +1,16 @@
-"""Human hand motion -> robot hand joint trajectories with dex-retargeting (DexPilot, vector) or the
-paper's angle matching (`handvla.retarget.angle`), for any hand with a dex-retargeting config and URDF.
+"""Human hand motion -> robot hand joint trajectories with dex-retargeting (DexPilot, vector, position)
+or the paper's angle matching (`handvla.retarget.angle`), for any hand with a dex-retargeting config
+and URDF.
 
 A config is a dex-retargeting YAML file (a path, or the file name of one shipped in
 ``dex_retargeting/configs/teleop/``); its ``urdf_path`` is resolved against ``urdf_dir``. The method
-defaults to the config's type; the other one is derived from the config's fingertips (a DexPilot
+defaults to the config's type; the others are derived from the config's fingertips (a DexPilot
 config's ``wrist_link_name`` + ``finger_tip_link_names``, a vector config whose vectors all start at
-one link and at the human wrist), so one config serves ``dexpilot``, ``vector`` and ``angle``
-(position configs need the wrist pose in the robot's world and are refused).
+one link and at the human wrist, a position config's links from the URDF's root), so one config
+serves ``dexpilot``, ``vector``, ``angle`` and ``position``. Everything runs in the hand frame
+(`handvla.retarget.human`) with the robot's root at the wrist: position retargeting matches the
+links' positions relative to the wrist (scaled by the config's scaling factor, as vectors are), and
+the free wrist joint of dex-retargeting's offline position configs is dropped.
 
 Frames where the human hand is not valid hold the previous joint positions (the rest pose before the
 first valid one) and are marked invalid. The fingertip error of a frame is the mean over the config's
@@ -40,7 +44,7 @@ from handvla.retarget.angle import (
 )
 from handvla.retarget.human import HumanHand, to_hand_frame
 
-METHODS = ("dexpilot", "vector", "angle")
+METHODS = ("dexpilot", "vector", "angle", "position")
 URDF_DIR_ENV = "HANDVLA_URDF_DIR"
 TIP_STRIDE = 4  # OpenPose: the fingertips are keypoints 4, 8, 12, 16, 20
 
@@ -121,6 +125,15 @@ def urdf_model(path: Path) -> Any:
     return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False)
 
 
+def _root_link(model: Any, path: Path) -> str:
+    """The link of a loaded URDF that no joint has as its child."""
+    children = {joint.child for joint in model.joint_map.values()}
+    roots = [name for name in model.link_map if name not in children]
+    if len(roots) != 1:
+        raise ValueError(f"{path}: expected one root link, found {roots}")
+    return roots[0]
+
+
 def _mimic_joints(model: Any) -> list[tuple[str, str, float, float]]:
     """``(mimic joint, source joint, multiplier, offset)`` of every mimic joint of a loaded URDF."""
     out = []
@@ -141,7 +154,8 @@ class Fingertips:
     human: tuple[int, ...]
 
 
-def _fingertips(cfg: dict[str, Any], source: str) -> Fingertips:
+def _fingertips(cfg: dict[str, Any], source: str, base_link: str) -> Fingertips:
+    """The fingertip set of a config (a position config's links count from the URDF's root link)."""
     kind = str(cfg.get("type", "")).lower()
     if kind == "dexpilot":
         tips = tuple(cfg["finger_tip_link_names"])
@@ -161,21 +175,26 @@ def _fingertips(cfg: dict[str, Any], source: str) -> Fingertips:
                 "fingertip set for dexpilot / angle (use --method vector)"
             )
         return Fingertips(origins[0], tuple(cfg["target_task_link_names"]), tuple(int(h) for h in human[1]))
-    raise ValueError(
-        f"{source}: retargeting type {kind!r} is not supported (dexpilot or vector; position retargeting "
-        "needs the wrist pose in the robot's world)"
-    )
+    if kind == "position":
+        human = np.asarray(cfg["target_link_human_indices"], dtype=int).reshape(-1)
+        return Fingertips(base_link, tuple(cfg["target_link_names"]), tuple(int(h) for h in human))
+    raise ValueError(f"{source}: retargeting type {kind!r} is not one of dexpilot, vector, position")
 
 
-def _as_method(cfg: dict[str, Any], tips: Fingertips, method: str) -> dict[str, Any]:
-    """The config dict for ``method`` (dexpilot or vector) from the fingertip set."""
+def _as_method(cfg: dict[str, Any], tips: Fingertips, method: str, source: str) -> dict[str, Any]:
+    """The config dict for ``method`` (dexpilot, vector or position) from the fingertip set. Position
+    retargeting runs in the hand frame with the robot's root at the wrist: a free joint is dropped."""
     if method == cfg["type"].lower():
-        return dict(cfg)
-    out = {k: v for k, v in cfg.items() if k not in ("target_link_human_indices",)}
+        return {**cfg, "add_dummy_free_joint": False} if method == "position" else dict(cfg)
+    out = {k: v for k, v in cfg.items() if k not in ("target_link_human_indices", "add_dummy_free_joint")}
     out["type"] = method
     order = np.argsort(tips.human)
     links, human = [tips.tips[i] for i in order], [tips.human[i] for i in order]
     if method == "dexpilot":
+        keep = [i for i, h in enumerate(human) if h > 0 and h % TIP_STRIDE == 0]
+        if len(keep) < 2:
+            raise ValueError(f"{source}: fewer than two fingertip links, so no DexPilot retargeting")
+        links, human = [links[i] for i in keep], [human[i] for i in keep]
         out["wrist_link_name"], out["finger_tip_link_names"] = tips.wrist, links
         if human != [TIP_STRIDE * (i + 1) for i in range(len(links))]:
             n = len(links)
@@ -183,6 +202,8 @@ def _as_method(cfg: dict[str, Any], tips: Fingertips, method: str) -> dict[str, 
             task = [i for i in range(1, n) for _ in range(i + 1, n + 1)] + list(range(1, n + 1))
             key = [0, *human]
             out["target_link_human_indices"] = [[key[o] for o in origin], [key[t] for t in task]]
+    elif method == "position":
+        out["target_link_names"], out["target_link_human_indices"] = links, human
     else:
         out["target_origin_link_names"] = [tips.wrist] * len(links)
         out["target_task_link_names"] = links
@@ -253,10 +274,9 @@ class Retargeter:
             raise ValueError(f"{self.config_path}: no 'retargeting' section (not a dex-retargeting config)")
         cfg = dict(raw["retargeting"])
         source = str(self.config_path)
-        self.fingertips = _fingertips(cfg, source)
-        self.method = (method or cfg["type"]).lower()
+        self.method = str(method or cfg.get("type", "")).lower()
         if self.method not in METHODS:
-            raise ValueError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+            raise ValueError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
         urdf = Path(str(cfg.get("urdf_path", "")))
         if not urdf.is_absolute():
             root = urdf_dir or os.environ.get(URDF_DIR_ENV)
@@ -267,6 +287,12 @@ class Retargeter:
             urdf = Path(root).expanduser() / urdf
         if not urdf.is_file():
             raise ValueError(f"{source}: URDF {urdf} not found")
+        try:
+            with quiet_loader():
+                self.seq_urdf = urdf_model(urdf)
+        except Exception as err:  # the URDF parser raises many kinds (lxml, yourdfpy)
+            raise ValueError(f"{urdf}: not a readable URDF ({err})") from None
+        self.fingertips = _fingertips(cfg, source, _root_link(self.seq_urdf, urdf))
         self.robot_side = _robot_side(self.config_path, cfg)
         self.scaling = float(cfg.get("scaling_factor", 1.0))
         self.angle_map: AngleMap | None = None
@@ -274,12 +300,11 @@ class Retargeter:
             self.angle_map = self._angle_map(raw, cfg, source)
             built = self._angle_config(cfg)
         else:
-            built = _as_method(cfg, self.fingertips, self.method)
+            built = _as_method(cfg, self.fingertips, self.method, source)
         built["urdf_path"] = str(urdf)
         try:
             with quiet_loader(), private_build_dir():
                 self.seq = RetargetingConfig.from_dict(built).build()
-                self.seq_urdf = urdf_model(urdf)
         except (ValueError, KeyError, TypeError, RuntimeError) as err:
             raise ValueError(f"{source}: cannot build the {self.method} retargeting ({err})") from None
         robot = self.seq.optimizer.robot
@@ -376,11 +401,13 @@ class Retargeter:
             projected[:] = False
 
     def reference(self, keypoints: np.ndarray) -> np.ndarray:
-        """The optimiser's reference vectors of hand-frame ``keypoints (21, 3)``."""
+        """The optimiser's reference of hand-frame ``keypoints (21, 3)``: vectors, or for position
+        retargeting the positions relative to the wrist, scaled by the config's scaling factor as the
+        vector optimisers scale theirs."""
         opt = self.seq.optimizer
         index = opt.target_link_human_indices
         if opt.retargeting_type == "POSITION":
-            return keypoints[index]
+            return self.scaling * (keypoints[index] - keypoints[0])
         return keypoints[index[1]] - keypoints[index[0]]
 
     def step(self, keypoints: np.ndarray) -> np.ndarray:

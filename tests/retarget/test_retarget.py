@@ -61,7 +61,7 @@ def test_hand_frame_is_the_palm_frame_and_invariant(hand):
     )
 
 
-@pytest.mark.parametrize("method", ["vector", "dexpilot", "angle"])
+@pytest.mark.parametrize("method", ["vector", "dexpilot", "angle", "position"])
 def test_generated_hand_beats_rest_pose_within_limits(hand, method):
     urdf_dir, config = hand
     r = Retargeter(config, urdf_dir, method)
@@ -77,7 +77,8 @@ def test_generated_hand_beats_rest_pose_within_limits(hand, method):
     err, rest = np.nanmean(result.vector_error), np.nanmean(result.rest_error)
     assert err < 0.5 * rest, (err, rest)
     if method == "vector":
-        # the robot can reach the motion exactly: the optimiser gets close
+        # the robot can reach the motion exactly: the optimiser gets close (position retargeting stops
+        # earlier: dex-retargeting gives it a looser tolerance)
         assert err < 0.01, err
 
 
@@ -157,7 +158,7 @@ def test_cli_on_episode_and_prediction(tmp_path, hand):
 @pytest.mark.parametrize(
     "extra, message",
     [
-        (["--method", "position"], "--method must be one of"),
+        (["--method", "bogus"], "--method must be one of"),
         (["--side", "middle"], "--side must be left or right"),
         (["--hand", "no_such_hand"], "no such config file"),
     ],
@@ -278,3 +279,19 @@ def test_build_leaves_no_temporary_urdf_copy(hand, tmp_path, monkeypatch):
     Retargeter(config, urdf_dir, "dexpilot")
     assert list(tmp_path.iterdir()) == []
     assert tempfile.mkdtemp.__module__ == "tempfile"
+
+
+@pytest.mark.parametrize(
+    "config", ["inspire_hand_right.yml", "allegro_hand_right.yml", "leap_hand_right.yml"]
+)
+def test_shipped_offline_position_configs(config, example_episode_path):
+    """dex-retargeting's offline position configs (a free wrist joint, dropped here: hand frame)."""
+    import dex_retargeting
+
+    if not SHARED_HANDS.is_dir():
+        pytest.skip(f"robot hand URDFs {SHARED_HANDS} are absent (they live in ../shared/data)")
+    path = Path(dex_retargeting.__file__).parent / "configs" / "offline" / config
+    r = Retargeter(path, SHARED_HANDS)
+    assert r.method == "position" and not any("dummy" in n for n in r.joint_names)
+    result = r.run(load_human_hand(example_episode_path))
+    assert np.nanmean(result.vector_error) < np.nanmean(result.rest_error)
