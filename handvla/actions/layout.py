@@ -11,8 +11,11 @@ the translation and rotation parts are per-step deltas, the fingers absolute. St
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
-SIDES = ("left", "right")
+#: A hand side; vectors hold the hands in the order of `SIDES`.
+Side = Literal["left", "right"]
+SIDES: tuple[Side, Side] = ("left", "right")
 CHUNK = 16  # actions per chunk (fwd_pred_next_n)
 
 HAND_DIM = 51

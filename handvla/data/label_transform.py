@@ -17,9 +17,8 @@ import numpy as np
 from handvla.actions.instruction import make_instruction, parse_instruction
 from handvla.actions.layout import HAND_DIM, HUMAN_STATE_HAND_DIM, ROT, TRANSL
 from handvla.data.human_sample import HumanSample
-from handvla.geometry import euler_xyz_to_matrix, matrix_to_euler_xyz
+from handvla.geometry import MIRROR_X, euler_xyz_to_matrix, matrix_to_euler_xyz
 
-MIRROR_X = np.diag([-1.0, 1.0, 1.0])
 _SIDE_WORD = re.compile(r"\b(left|right)\b", re.IGNORECASE)
 
 

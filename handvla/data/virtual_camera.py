@@ -18,10 +18,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from handvla.geometry import axis_angle_to_matrix, project
+from handvla.geometry import MIRROR_X, axis_angle_to_matrix, project
 
 PALM_JOINTS = (0, 2, 5, 9, 13, 17)  # OpenPose order: wrist, thumb MCP, index/middle/ring/pinky MCP
-MIRROR_X = np.diag([-1.0, 1.0, 1.0])
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,7 @@ from typing import Any, cast
 
 import numpy as np
 
+from handvla.actions.layout import SIDES, Side
 from handvla.episodes._checks import (
     as_array,
     as_float_scalar,
@@ -46,7 +47,7 @@ from handvla.episodes._checks import (
 )
 from handvla.episodes.errors import EpisodeError
 from handvla.episodes.motion import camera_motion, hand_motion_maxima, wrist_steps
-from handvla.episodes.text import SIDES, Caption, Side, check_text
+from handvla.episodes.text import Caption, check_text
 from handvla.geometry import rotate_to_camera, world_to_camera
 
 CAPTION_PENDING = "pending"

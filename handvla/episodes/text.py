@@ -9,13 +9,11 @@ active); the integers may be Python or numpy ints (the official example mixes bo
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
+from handvla.actions.layout import SIDES
 from handvla.episodes._checks import is_int
 from handvla.episodes.errors import EpisodeError
-
-Side = Literal["left", "right"]
-SIDES: tuple[Side, Side] = ("left", "right")
 
 
 @dataclass(frozen=True)

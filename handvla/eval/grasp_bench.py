@@ -35,12 +35,12 @@ from scipy.spatial import cKDTree
 from handvla import __version__
 from handvla.actions.instruction import parse_instruction
 from handvla.geometry import orthonormality_error, unproject
+from handvla.hands.joints import OPENPOSE_FINGERTIPS as TIPS
 from handvla.json_io import JSONFileError, read_json
 
 IMAGE_NAMES = ("image.png", "image.jpg")
 ITEM_JSON = "item.json"
 POINTS_FILE = "object_points.npy"
-TIPS = (4, 8, 12, 16, 20)  # OpenPose fingertips
 
 
 class BenchmarkError(ValueError):

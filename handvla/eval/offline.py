@@ -27,8 +27,8 @@ from handvla.actions.layout import SIDES
 from handvla.actions.trajectory import HandTrajectory, integrate_chunks
 from handvla.data.human_sample import human_sample
 from handvla.data.sources import EpisodeSource
-from handvla.eval.grasp_bench import TIPS
 from handvla.geometry import geodesic_angle
+from handvla.hands.joints import OPENPOSE_FINGERTIPS as TIPS
 from handvla.video.reader import VideoReader
 
 METRICS = ("ade_cm", "fde_cm", "rot_deg", "finger_deg", "tip_mm")

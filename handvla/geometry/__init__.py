@@ -17,6 +17,7 @@ from handvla.geometry.cameras import (
 )
 from handvla.geometry.rotations import (
     EULER_ORDER,
+    MIRROR_X,
     axis_angle_to_matrix,
     euler_xyz_to_matrix,
     geodesic_angle,
@@ -44,6 +45,7 @@ from handvla.geometry.se3 import (
 
 __all__ = [
     "EULER_ORDER",
+    "MIRROR_X",
     "UnifiedCamera",
     "axis_angle_to_matrix",
     "camera_centers",

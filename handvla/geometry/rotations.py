@@ -20,6 +20,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 EULER_ORDER = "xyz"
+#: The mirror ``M = diag(-1, 1, 1)`` in x: between a left hand and the right-hand model, and of a
+#: horizontally flipped camera.
+MIRROR_X = np.diag([-1.0, 1.0, 1.0])
 
 
 def _batched(fn_in, x: np.ndarray, tail: tuple[int, ...]) -> tuple[Rotation, tuple[int, ...]]:

@@ -7,13 +7,12 @@ is shared by both sides, and mesh faces are re-wound ``(0, 2, 1)``.
 
 from __future__ import annotations
 
-from typing import Literal
-
 import numpy as np
 
-Side = Literal["right", "left"]
-#: The mirror ``M = diag(-1, 1, 1)`` between a left hand and the right model.
-MIRROR_X = np.diag([-1.0, 1.0, 1.0])
+from handvla.actions.layout import Side
+from handvla.geometry.rotations import MIRROR_X
+
+__all__ = ["MIRROR_X", "Side", "check_side", "mirror_points", "mirror_rotations"]
 
 
 def check_side(side: str) -> Side:

@@ -28,6 +28,7 @@ from handvla.actions.trajectory import HandTrajectory
 from handvla.geometry import project
 from handvla.hands import HandSkeleton
 from handvla.hands.joints import MANO_PARENTS, MANO_TIP_PARENTS, OPENPOSE_PARENTS
+from handvla.hands.joints import OPENPOSE_FINGERTIPS as FINGERTIPS
 from handvla.hands.synthetic import synthetic_rest_skeleton
 from handvla.viz.mesh import Mesh, draw_meshes
 
@@ -35,7 +36,6 @@ if TYPE_CHECKING:
     from handvla.hands import ManoLayer, ManoOutput
 
 WRIST = 0
-FINGERTIPS = (4, 8, 12, 16, 20)  # OpenPose: thumb, index, middle, ring, pinky
 MIN_DEPTH = 0.05
 SIDE_COLOURS = {"left": (255, 140, 0), "right": (0, 170, 255)}  # RGB
 TIP_COLOURS = ((230, 60, 60), (60, 200, 60), (60, 90, 230), (220, 200, 40), (200, 60, 200))

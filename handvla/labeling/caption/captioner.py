@@ -19,6 +19,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from handvla.actions.layout import SIDES
 from handvla.episodes.records import CAPTION_NA
 from handvla.labeling.caption.client import VLMClient, VLMError
 from handvla.labeling.caption.prompts import (
@@ -32,8 +33,6 @@ from handvla.labeling.caption.prompts import (
 from handvla.labeling.caption.render import NUM_FRAMES, CaptionMotion, FrameSource, segment_images
 
 log = logging.getLogger(__name__)
-
-SIDES = ("left", "right")
 
 
 @dataclass(frozen=True)
