@@ -137,3 +137,42 @@ def test_execute_flags_and_sim_driver():
     assert isinstance(SimulatedHand(), RobotDriver)
     result = CliRunner().invoke(app, ["model", "export-official", "--help"], env={"COLUMNS": "300"})
     assert result.exit_code == 0 and "MODEL_DIR" in result.output and "OUT" in result.output
+
+
+def test_estimators_by_name_and_importers():
+    """issue 16: ``motion`` / ``process`` take ``--hands mediapipe|hawor:DIR``, ``--poses
+    colmap|megasam:FILE[?metric]``, ``--intrinsics moge:FILE|droidcalib:FILE``, ``--estimators FILE.yaml``,
+    ``--mano``; third-party estimators in the entry-point group ``handvla.estimators``; the importers."""
+    for command in ("motion", "process"):
+        result = CliRunner().invoke(app, [command, "--help"], env={"COLUMNS": "300"})
+        assert result.exit_code == 0, result.output
+        for text in ("--hands", "hawor:DIR", "--poses", "megasam:FILE", "--intrinsics", "moge:FILE",
+                     "droidcalib:FILE", "--estimators", "--mano"):  # fmt: skip
+            assert text in result.output, (command, text)
+    from handvla.labeling import MotionOptions
+    from handvla.perception.estimators import ESTIMATOR_GROUP, build_estimators, read_estimators_file
+    from handvla.perception.importers import (
+        hawor_to_vitra,
+        megasam_intrinsics,
+        read_droidcalib,
+        read_hawor_cam_space,
+        read_hawor_slam,
+        read_hawor_world_space,
+        read_megasam,
+        read_moge_intrinsics,
+    )
+    from handvla.perception.protocols import CameraPoseEstimator, HandEstimator, IntrinsicsEstimator
+
+    assert ESTIMATOR_GROUP == "handvla.estimators"
+    opt = MotionOptions(hands="hawor:DIR", poses="megasam:FILE?metric", mano="MANO_DIR")
+    assert (opt.hands, opt.poses, opt.mano) == ("hawor:DIR", "megasam:FILE?metric", "MANO_DIR")
+    for f in (read_estimators_file, hawor_to_vitra, megasam_intrinsics, read_droidcalib, read_hawor_cam_space,
+              read_hawor_slam, read_hawor_world_space, read_megasam, read_moge_intrinsics):  # fmt: skip
+        assert callable(f), f
+    from pathlib import Path
+
+    from handvla.perception.estimators import EstimatorSettings
+
+    built = build_estimators(EstimatorSettings(video=Path("v.mp4")))
+    assert isinstance(built.hands, HandEstimator) and isinstance(built.poses, CameraPoseEstimator)
+    assert isinstance(built.intrinsics, IntrinsicsEstimator)

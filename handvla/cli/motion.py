@@ -1,4 +1,8 @@
-"""``handvla motion VIDEO --out FILE.npy``: 3D motion labels of a video as one VITRA-1M episode."""
+"""``handvla motion VIDEO --out FILE.npy``: 3D motion labels of a video as one VITRA-1M episode.
+
+Each perception stage is an estimator chosen by name: ``--hands mediapipe|hawor:DIR``,
+``--poses colmap|megasam:FILE[?metric]``, ``--intrinsics FILE|moge:FILE|droidcalib:FILE|megasam:FILE``,
+or all at once with ``--estimators FILE.yaml``; GPU tools' results are imported (docs/gpu_pipeline.md)."""
 
 from __future__ import annotations
 
@@ -8,6 +12,14 @@ from typing import Annotated
 import typer
 
 from handvla.cli.common import Verbose, apply_verbose
+from handvla.cli.estimator_options import (
+    EstimatorsOption,
+    HandsOption,
+    IntrinsicsOption,
+    ManoOption,
+    PosesOption,
+    estimator_choices,
+)
 
 app = typer.Typer(add_completion=False, help=__doc__)
 
@@ -16,9 +28,7 @@ app = typer.Typer(add_completion=False, help=__doc__)
 def motion(
     video: Annotated[Path, typer.Argument(help="input video")],
     out: Annotated[Path, typer.Option("--out", help="episode file to write (.npy)")],
-    intrinsics: Annotated[
-        Path | None, typer.Option("--intrinsics", help="K (3x3) or Ego4D {K, D, xi} file")
-    ] = None,
+    intrinsics: IntrinsicsOption = None,
     fov_deg: Annotated[
         float | None, typer.Option("--fov-deg", help="horizontal field of view, degrees")
     ] = None,
@@ -32,6 +42,10 @@ def motion(
         float,
         typer.Option("--overlap-seconds", help="frames shared by consecutive clips (at most half a clip)"),
     ] = 2.0,
+    hands: HandsOption = None,
+    poses: PosesOption = None,
+    estimators: EstimatorsOption = None,
+    mano: ManoOption = None,
     verbose: Verbose = False,
 ) -> None:
     """Label VIDEO (camera, intrinsics, both hands) and write the episode to OUT."""
@@ -39,6 +53,8 @@ def motion(
     from handvla.episodes import write_episode
     from handvla.labeling import MotionOptions, label_motion
     from handvla.labeling.motion_clips import check_clip_options
+    from handvla.perception.estimators import EstimatorError
+    from handvla.perception.importers import UpstreamFormatError
     from handvla.perception.intrinsics import IntrinsicsError
     from handvla.perception.mediapipe_hands import HandModelError
     from handvla.video import VideoError
@@ -48,11 +64,15 @@ def motion(
         raise typer.Exit(2)
     try:
         check_clip_options(clip_seconds, overlap_seconds)
+        chosen = estimator_choices(intrinsics, hands, poses, estimators, mano)
     except ValueError as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from None
+    named = {k: chosen[k] for k in ("motion", "poses", "hands") if chosen[k] is not None}
     options = MotionOptions(
-        intrinsics=intrinsics,
+        intrinsics=chosen["intrinsics"],
+        mano=chosen["mano"],
+        **named,
         fov_deg=fov_deg,
         motion_threshold=motion_threshold,
         clip_seconds=clip_seconds,
@@ -60,6 +80,9 @@ def motion(
     )
     try:
         result = label_motion(video, options)
+    except (EstimatorError, UpstreamFormatError) as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from None
     except (VideoError, ValueError) as err:
         msg = str(err) if str(video) in str(err) else f"{video}: {err}"
         typer.echo(f"error: cannot label {msg}", err=True)

@@ -20,6 +20,14 @@ from handvla.cli.common import (
     clean_errors,
     secret_option,
 )
+from handvla.cli.estimator_options import (
+    EstimatorsOption,
+    HandsOption,
+    IntrinsicsOption,
+    ManoOption,
+    PosesOption,
+    estimator_choices,
+)
 
 EXAMPLE_CLIP_URL = "https://github.com/microsoft/VITRA/raw/main/data/examples/videos/03cc49c3-a7d1-445b-9a2a-545c4fae6843.mp4"
 
@@ -40,10 +48,7 @@ def process(
     ray_address: Annotated[
         str | None, typer.Option(help="Ray cluster address (default: a local Ray).")
     ] = None,
-    intrinsics: Annotated[
-        Path | None,
-        typer.Option(help="Intrinsics: a 3x3 K (.json / .npy) or an official Ego4D intrinsics .npy."),
-    ] = None,
+    intrinsics: IntrinsicsOption = None,
     fov_deg: Annotated[
         float | None, typer.Option(help="Horizontal FoV in degrees (instead of --intrinsics).")
     ] = None,
@@ -53,6 +58,10 @@ def process(
     overlap_seconds: Annotated[
         float, typer.Option(help="Seconds shared by consecutive clips (at most half a clip).")
     ] = 2.0,
+    hands: HandsOption = None,
+    poses: PosesOption = None,
+    estimators: EstimatorsOption = None,
+    mano: ManoOption = None,
     vlm_base_url: VlmBaseUrl = None,
     vlm_model: VlmModel = None,
     vlm_api_key: VlmApiKey = None,
@@ -60,7 +69,11 @@ def process(
     vlm_config: VlmConfig = None,
     verbose: Verbose = False,
 ) -> None:
-    """Motion labeling -> segmentation -> captioning -> episodes, resumable; a manifest per video."""
+    """Motion labeling -> segmentation -> captioning -> episodes, resumable; a manifest per video.
+
+    Perception estimators are chosen by name (--hands, --poses, --intrinsics, or --estimators FILE.yaml;
+    paths may hold {stem} of each video): MediaPipe + COLMAP on the CPU by default, HaWoR / MegaSaM /
+    MoGe-2 / DroidCalib results imported (docs/gpu_pipeline.md)."""
     apply_verbose(verbose)
     from handvla.labeling.caption.settings import resolve_vlm_settings
     from handvla.labeling.motion_clips import check_clip_options
@@ -77,8 +90,12 @@ def process(
             },
             vlm_config,
         )
+        chosen = estimator_choices(intrinsics, hands, poses, estimators, mano)
         settings = ProcessSettings(
-            intrinsics=None if intrinsics is None else str(intrinsics),
+            intrinsics=chosen["intrinsics"],
+            hands=chosen["hands"],
+            poses=chosen["poses"],
+            mano=chosen["mano"],
             fov_deg=fov_deg,
             clip_seconds=clip_seconds,
             overlap_seconds=overlap_seconds,

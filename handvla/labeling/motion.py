@@ -6,19 +6,21 @@ its frames are decoded), timing each stage summed over the clips (`MotionResult.
 
 1. **read:** the clip's frames, resized to at most ``work_width`` px wide (default 480; K is estimated
    at this size and scaled back to the video's size in the episode); Ego4D calibrations undistort here;
-2. **hands:** `MediaPipeHands` (VIDEO mode) and hand/forearm masks;
+2. **hands:** the hand estimator (default `MediaPipeHands`, VIDEO mode) and hand/forearm masks;
 3. **motion:** `FlowCameraMotion` decides static vs moving (score and threshold are reported);
-4. **poses + intrinsics:** moving: `ColmapPoses` (focal self-calibrated unless K / FoV are given);
-   static: identity extrinsics and the user K, else the default FoV. If the SfM fails, the camera
-   falls back to chained KLT rotations with zero translation (``result.notes`` says so). The clip's
+4. **poses + intrinsics:** moving: the pose estimator (default `ColmapPoses`; focal self-calibrated
+   unless K / FoV are given); static: identity extrinsics and the user K, else the default FoV. If the
+   SfM fails, the camera falls back to chained KLT rotations with zero translation (``result.notes``
+   says so). An imported pose estimator (MegaSaM) gives every clip's poses, static or not. The clip's
    world is its first frame's camera;
 
 then chooses **one K for the video**: the user's when given, else the median focal of the clips whose
 SfM self-calibrated it, else the default FoV (static clips, failed SfM); and with that K, per clip:
 
-5. **lift:** metric camera-space joints per hand (`handvla.perception.hand3d`);
-6. **scale:** moving camera: `HandDepthScale` turns the SfM units into metres (unscaled and noted
-   when impossible);
+5. **lift:** metric camera-space joints per hand (`handvla.perception.hand3d`; an estimator giving
+   MANO hands, HaWoR, gives its own joints);
+6. **scale:** poses not metric (SfM, undeclared MegaSaM): `HandDepthScale` turns their units into
+   metres (unscaled and noted when impossible);
 
 and finally, over the video:
 
@@ -26,7 +28,12 @@ and finally, over the video:
    shared frames (`compose_extrinsics`: rigid for metric clips, scale from the overlap for the others);
    each clip's hands composed with the video's camera-to-world poses and cleaned
    (`clean_world_track`), blended across clips (`blend_joints`), then IK (`fit_rotations`) in world
-   space on the blended joints, and `HandTrack.from_world`.
+   space on the blended joints, and `HandTrack.from_world`; MANO hands are moved into the world
+   frame by frame as they are (no cleaning, no IK: their rotations are kept).
+
+Each stage's estimator is chosen by name (``MotionOptions.hands`` / ``poses`` / ``motion``, and
+``intrinsics`` also ``moge:FILE`` / ``droidcalib:FILE`` / ``megasam:FILE``;
+`handvla.perception.estimators`), or given built (``MotionOptions.estimators``).
 
 With one clip, step 7 is exactly the single-run labeling (identity alignment, no blending). The
 episode spans the whole video (``video_decode_frame = 0..T-1``), ``anno_type`` is the hand kept on more
@@ -59,8 +66,9 @@ from handvla.labeling.motion_clips import (
 )
 from handvla.labeling.motion_stages import SIDES, ClipLabels, lift_clip, observe_clip, probe_video
 from handvla.labeling.motion_world import CleaningOptions, clean_world_track
+from handvla.perception.estimators import Estimators, EstimatorSettings, build_estimators
 from handvla.perception.hand3d import DEFAULT_HAND_SCALE, fit_rotations
-from handvla.perception.protocols import CameraMotionResult, CameraPoses, HandDetections
+from handvla.perception.protocols import CameraMotionResult, CameraPoses, ClipContext, HandDetections
 
 
 @dataclass
@@ -81,6 +89,12 @@ class MotionOptions:
     cleaning: CleaningOptions = field(default_factory=CleaningOptions)
     clip_seconds: float = 20.0  # clip length (`plan_clips`)
     overlap_seconds: float = 2.0  # frames shared by consecutive clips, at most half a clip
+    # estimators by name (`handvla.perception.estimators`; ``intrinsics`` also takes moge:FILE, ...)
+    motion: str = "flow"
+    poses: str = "colmap"  # or megasam:FILE[?metric]
+    hands: str = "mediapipe"  # or hawor:DIR[?infilled]
+    mano: str | Path | None = None  # MANO file / directory for MANO importers (else $HANDVLA_MANO)
+    estimators: Estimators | None = None  # prebuilt estimators (then the names above are not used)
 
 
 @dataclass(frozen=True)
@@ -141,6 +155,39 @@ def _world_hand(
     return blend_joints([c.span for c in clips], joints, kept)
 
 
+def video_estimators(path: Path, opt: MotionOptions) -> Estimators:
+    """The estimators ``opt`` names for the video at ``path`` (templates expanded with it)."""
+    settings = EstimatorSettings(
+        video=path, intrinsics=opt.intrinsics, fov_deg=opt.fov_deg, motion_threshold=opt.motion_threshold,
+        hand_model=opt.hand_model, hand_confidence=opt.hand_confidence, sfm_stride=opt.sfm_stride,
+        mano=opt.mano,
+    )  # fmt: skip
+    return build_estimators(settings, motion=opt.motion, poses=opt.poses, hands=opt.hands)
+
+
+def _mano_track(clips: list[ClipLabels], ext: np.ndarray, side: str) -> HandTrack:
+    """The track of a hand whose estimator gave MANO hands (`handvla.perception.protocols.ManoHands`):
+    each frame's camera-space hand (from the clip owning the frame) moved into the video's world with
+    ``ext`` ``(T, 4, 4)``; no cleaning nor IK (the estimator's rotations are kept). ``beta`` is the mean
+    of the kept frames' shapes."""
+    spans = [c.span for c in clips]
+    T = ext.shape[0]
+    owner = frame_owners(spans, T)
+    local = np.arange(T) - np.array([spans[k].start for k in owner])
+    hands = [clips[k].detections.mano[side] for k in owner]
+    pick = lambda name: np.stack([getattr(h, name)[i] for h, i in zip(hands, local, strict=True)])  # noqa: E731
+    kept = pick("valid")
+    c2w = invert_se3(ext)
+    R = c2w[:, :3, :3]
+    glob = np.where(kept[:, None, None], R @ pick("global_orient"), R)
+    pose = np.where(kept[:, None, None, None], pick("hand_pose"), np.eye(3))
+    joints = transform_points(c2w, pick("joints"))
+    joints[~kept] = 0.0
+    beta = pick("betas")[kept].mean(axis=0)
+    rest = pick("rest_wrist")[kept].mean(axis=0)
+    return HandTrack.from_world(ext, beta, glob, pose, joints, kept.astype(np.int64), canonical_wrist=rest)
+
+
 def _composite(
     clips: list[ClipLabels], cameras: ComposedCameras, K: np.ndarray
 ) -> tuple[CameraMotionResult, CameraPoses, HandDetections]:
@@ -199,7 +246,12 @@ def label_motion(video: str | Path, options: MotionOptions | None = None) -> Mot
 
     num_frames, fps, (src_h, src_w) = probe_video(path)
     spans = plan_clips(num_frames, fps, opt.clip_seconds, opt.overlap_seconds)
-    clips = [observe_clip(path, span, fps, opt, lap) for span in spans]
+    est = opt.estimators or video_estimators(path, opt)
+
+    def context(span: ClipSpan) -> ClipContext:
+        return ClipContext(path, span.start, fps, (src_h, src_w), num_frames)
+
+    clips = [observe_clip(path, span, context(span), opt, est, lap) for span in spans]
     h, w = clips[0].size
     K, source = _video_intrinsics(clips)
     for clip in clips:
@@ -218,6 +270,10 @@ def label_motion(video: str | Path, options: MotionOptions | None = None) -> Mot
         if not any(c.detected[side].any() for c in clips):
             tracks[side] = HandTrack.absent(ext)
             kept_counts[side] = 0
+            continue
+        if any(side in c.detections.mano for c in clips):
+            tracks[side] = _mano_track(clips, ext, side)
+            kept_counts[side] = int(tracks[side].kept.sum())
             continue
         world, kept = _world_hand(clips, ext, side, fps, opt)
         kept_counts[side] = int(kept.sum())

@@ -4,6 +4,9 @@
 frames ``[start, stop)`` of a video, decoding only those; `lift_clip` runs stages 5-6 (metric
 camera-space hands, metric scale of the SfM) with the K chosen for the whole video. Arrays are over the
 clip's ``T_k`` frames; the clip's world is its first frame's camera.
+
+The estimators are the Protocols of `handvla.perception.protocols`, built by name
+(`handvla.perception.estimators`); nothing here names an implementation.
 """
 
 from __future__ import annotations
@@ -17,18 +20,18 @@ import cv2
 import numpy as np
 
 from handvla.labeling.motion_clips import ClipSpan
-from handvla.perception.camera_motion import FlowCameraMotion, klt_rotations
-from handvla.perception.colmap_poses import ColmapPoses, SfMError
+from handvla.perception.camera_motion import klt_rotations
+from handvla.perception.colmap_poses import SfMError
 from handvla.perception.hand3d import lift_track
-from handvla.perception.intrinsics import apply_undistortion, default_static_intrinsics, intrinsics_for_video
+from handvla.perception.intrinsics import apply_undistortion, default_static_intrinsics
 from handvla.perception.masks import detection_masks
-from handvla.perception.mediapipe_hands import MediaPipeHands
-from handvla.perception.protocols import CameraMotionResult, CameraPoses, HandDetections
+from handvla.perception.protocols import CameraMotionResult, CameraPoses, ClipContext, HandDetections
 from handvla.perception.scale import HandDepthScale, scale_poses
 from handvla.video import VideoReader
 
 if TYPE_CHECKING:
     from handvla.labeling.motion import MotionOptions
+    from handvla.perception.estimators import Estimators
 
 SIDES = ("left", "right")
 Lap = Callable[[str], None]  # adds the time since the previous lap to the named stage
@@ -95,35 +98,39 @@ def _rotation_only_poses(frames, masks, K) -> CameraPoses:
     )
 
 
-def observe_clip(path: Path, span: ClipSpan, fps: float, opt: MotionOptions, lap: Lap) -> ClipLabels:
-    """Stages 1-4 on the frames of ``span`` (the frames are not kept)."""
+def observe_clip(
+    path: Path, span: ClipSpan, context: ClipContext, opt: MotionOptions, est: Estimators, lap: Lap
+) -> ClipLabels:
+    """Stages 1-4 on the frames of ``span`` (the frames are not kept); ``context.start`` is
+    ``span.start``."""
     frames = read_frames(path, span, opt.work_width)
     h, w = frames[0].shape[:2]
     T = len(frames)
     notes: list[str] = []
-    user = intrinsics_for_video((h, w), opt.intrinsics, opt.fov_deg)
+    user = est.intrinsics((h, w), context)
     if user is not None and user.undistort is not None:
         frames = [apply_undistortion(f, user.undistort) for f in frames]
     lap("read")
 
-    detections = MediaPipeHands(opt.hand_model, confidence=opt.hand_confidence)(frames, fps)
+    detections = est.hands(frames, context)
     masks = detection_masks(detections)
     lap("hands")
 
-    estimator = FlowCameraMotion() if opt.motion_threshold is None else FlowCameraMotion(opt.motion_threshold)
-    motion = estimator(frames, masks)
+    motion = est.motion(frames, masks)
     moving = motion.moving if opt.force_moving is None else bool(opt.force_moving)
     lap("motion")
 
     calibrated = False
-    if moving:
+    if moving or not est.poses.follows_motion:
         K = user.K if user is not None else None
         try:
-            poses = ColmapPoses(stride=opt.sfm_stride)(frames, masks, K, fps)
-            if K is None:
+            poses = est.poses(frames, masks, K, context)
+            if K is None and poses.focal is not None:
                 K = np.array([[poses.focal, 0, w / 2.0], [0, poses.focal, h / 2.0], [0, 0, 1]])
                 calibrated = True
-            source = user.source if user is not None else "colmap"
+            elif K is None:
+                K = default_static_intrinsics((h, w)).K
+            source = user.source if user is not None else ("colmap" if calibrated else "default-fov")
             if not poses.registered.all():
                 notes.append(f"{int((~poses.registered).sum())} frames interpolated between SfM poses")
         except SfMError as err:
@@ -144,6 +151,11 @@ def observe_clip(path: Path, span: ClipSpan, fps: float, opt: MotionOptions, lap
 def lift_clip(clip: ClipLabels, K: np.ndarray, opt: MotionOptions, lap: Lap) -> None:
     """Stages 5-6 on ``clip`` (in place) with the video's ``K`` ``(3, 3)``."""
     for side in SIDES:
+        mano = clip.detections.mano.get(side)
+        if mano is not None:  # the estimator's own 3D (metric MANO joints in its camera)
+            clip.joints_cam[side] = mano.joints
+            clip.detected[side] = mano.valid
+            continue
         kp, z, world, valid = _side_arrays(clip.detections, side)
         clip.joints_cam[side] = lift_track(
             kp, z, world, valid, K, opt.hand_scale, opt.depth_sigma, opt.skeleton
@@ -152,7 +164,7 @@ def lift_clip(clip: ClipLabels, K: np.ndarray, opt: MotionOptions, lap: Lap) -> 
     lap("lift")
 
     poses = clip.poses
-    if clip.moving and not poses.metric and poses.points_world.size:
+    if not poses.metric and poses.points_world.size:
         clip.scale = HandDepthScale()(poses, clip.joints_cam, clip.detected, K, image_width=clip.size[1])
         if clip.scale is None:
             clip.notes.append(

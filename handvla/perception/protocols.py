@@ -3,12 +3,18 @@
 Conventions: images are RGB uint8 ``(H, W, 3)``; pixels follow OpenCV (x right, y down, centre of the
 top-left pixel at (0, 0)); camera frames are OpenCV's (x right, y down, z forward); extrinsics are
 world→camera ``(4, 4)``; distances are metres unless stated otherwise.
+
+The labeling code (`handvla.labeling.motion_stages`) sees only these Protocols; the estimators are
+built by name (`handvla.perception.estimators`). Each stage gets the frames of one clip and a
+`ClipContext` saying where they come from (an estimator importing results computed on the whole video
+picks the clip's frames by ``context.start``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -36,11 +42,65 @@ class HandObservation:
 
 
 @dataclass(frozen=True)
+class ClipContext:
+    """Where the frames handed to an estimator come from.
+
+    Attributes:
+        video: the video file.
+        start: decoded frame index of the clip's first frame (``frames[t]`` is decoded frame
+            ``start + t``; frames are counted as decoded, from 0).
+        fps: frames per second of the video.
+        video_size: ``(height, width)`` of the decoded video, pixels (the frames may be smaller: the
+            pipeline's working resolution).
+        num_video_frames: decoded frames in the whole video.
+    """
+
+    video: Path
+    start: int
+    fps: float
+    video_size: tuple[int, int]
+    num_video_frames: int
+
+
+@dataclass(frozen=True)
+class ManoHands:
+    """One hand's MANO parameters over a clip's ``T`` frames, camera space, in VITRA's storage.
+
+    VITRA's storage (`handvla.hands.mano`): the right model for both sides, a left hand the right model
+    mirrored in x; ``global_orient`` of a left hand is the mirror conjugate ``M R M`` of the
+    right-model rotation and ``hand_pose`` is in the right model's space.
+
+    Attributes:
+        global_orient: ``(T, 3, 3)`` hand orientation in the camera frame (about the wrist joint).
+        hand_pose: ``(T, 15, 3, 3)`` local rotations of MANO joints 1..15 (flat-hand relative).
+        betas: ``(T, 10)`` MANO shape per frame.
+        wrist: ``(T, 3)`` wrist joint in the camera frame, metres (MANO ``J0(beta) + transl``).
+        rest_wrist: ``(T, 3)`` the side's rest wrist joint ``J0(beta)`` in the model frame, metres
+            (x-mirrored for a left hand), so that MANO's raw ``transl = wrist - rest_wrist``.
+        joints: ``(T, 21, 3)`` OpenPose-order joints in the camera frame, metres.
+        valid: ``(T,)`` bool, frames where the hand was estimated (the others hold placeholders).
+    """
+
+    global_orient: np.ndarray
+    hand_pose: np.ndarray
+    betas: np.ndarray
+    wrist: np.ndarray
+    rest_wrist: np.ndarray
+    joints: np.ndarray
+    valid: np.ndarray
+
+
+@dataclass(frozen=True)
 class HandDetections:
-    """Per-frame hand observations over a video (``frames[t]`` holds at most one hand per side)."""
+    """Per-frame hand observations over a video (``frames[t]`` holds at most one hand per side).
+
+    ``mano`` holds, per side, full MANO hands of an estimator that gives them (HaWoR): the pipeline then
+    takes their 3D instead of lifting the 2D keypoints and fitting rotations.
+    """
 
     frames: list[dict[str, HandObservation]]
     image_size: tuple[int, int]  # (height, width)
+    mano: dict[str, ManoHands] = field(default_factory=dict)
 
     @property
     def num_frames(self) -> int:
@@ -98,25 +158,39 @@ class CameraMotionEstimator(Protocol):
 
 @runtime_checkable
 class IntrinsicsEstimator(Protocol):
-    """Gives the pinhole K of frames of ``image_size`` ``(height, width)``."""
+    """Gives the pinhole K ``(3, 3)`` (pixels) of the clip's frames of ``image_size`` ``(height,
+    width)``, or None when it has no prior (the pose stage then self-calibrates the focal)."""
 
-    def __call__(self, image_size: tuple[int, int]) -> IntrinsicsResult: ...
+    def __call__(self, image_size: tuple[int, int], context: ClipContext) -> IntrinsicsResult | None: ...
 
 
 @runtime_checkable
 class CameraPoseEstimator(Protocol):
-    """Estimates world→camera extrinsics (up to scale) for every frame; may refine the focal."""
+    """Estimates world→camera extrinsics ``(T, 4, 4)`` for the clip's frames (up to scale unless
+    ``metric``; the world is the clip's first camera) with the clip's ``K`` ``(3, 3)`` (None: it
+    self-calibrates the focal, returned in `CameraPoses.focal`).
+
+    ``follows_motion``: True when it runs only on clips the motion stage calls moving (static clips
+    get identity poses, and a `handvla.perception.colmap_poses.SfMError` falls back to rotations);
+    False when its poses are used on every clip (results of a tool that ran on the whole video).
+    """
+
+    follows_motion: bool
 
     def __call__(
-        self, frames: Sequence[np.ndarray], masks: Sequence[np.ndarray | None], K: np.ndarray | None
+        self,
+        frames: Sequence[np.ndarray],
+        masks: Sequence[np.ndarray | None],
+        K: np.ndarray | None,
+        context: ClipContext,
     ) -> CameraPoses: ...
 
 
 @runtime_checkable
 class HandEstimator(Protocol):
-    """Detects and tracks hands over a video's frames."""
+    """Detects and tracks hands over the clip's frames (2D keypoints; 3D MANO when it has them)."""
 
-    def __call__(self, frames: Sequence[np.ndarray], fps: float) -> HandDetections: ...
+    def __call__(self, frames: Sequence[np.ndarray], context: ClipContext) -> HandDetections: ...
 
 
 @runtime_checkable

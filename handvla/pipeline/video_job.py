@@ -41,8 +41,11 @@ MOTION_SETTINGS_FILE = "motion-settings.json"
 class ProcessSettings:
     """Everything a video's work depends on (picklable: sent to worker processes / Ray tasks)."""
 
-    intrinsics: str | None = None  # a K (.json / .npy) or an official Ego4D intrinsics .npy
+    intrinsics: str | None = None  # a K (.json / .npy), an Ego4D intrinsics .npy, or moge:FILE, ...
     fov_deg: float | None = None  # horizontal FoV when no intrinsics are given
+    hands: str | None = None  # hand estimator spec (`handvla.perception.estimators`; None: mediapipe)
+    poses: str | None = None  # camera pose estimator spec (None: colmap)
+    mano: str | None = None  # MANO file / directory for MANO importers (else $HANDVLA_MANO)
     clip_seconds: float = 20.0  # motion labeling clip length (`handvla.labeling.motion_clips`)
     overlap_seconds: float = 2.0  # frames shared by consecutive motion clips
     segment: SegmentConfig = field(default_factory=SegmentConfig)
@@ -90,12 +93,15 @@ def done_record(dataset: DatasetDir, video_name: str) -> dict[str, Any]:
 
 def _motion_key(settings: ProcessSettings) -> dict[str, Any]:
     """The settings the motion stage depends on (recorded next to its cached result)."""
-    return {
+    key = {
         "intrinsics": settings.intrinsics,
         "fov_deg": settings.fov_deg,
         "clip_seconds": settings.clip_seconds,
         "overlap_seconds": settings.overlap_seconds,
     }
+    # estimator choices only when given, so that caches made before they existed stay valid
+    key.update({k: v for k, v in (("hands", settings.hands), ("poses", settings.poses)) if v is not None})
+    return key
 
 
 def _motion(
@@ -115,11 +121,14 @@ def _motion(
             stale.unlink(missing_ok=True)
     from handvla.labeling.motion import MotionOptions, label_motion
 
+    named = {k: v for k, v in (("hands", settings.hands), ("poses", settings.poses)) if v is not None}
     options = MotionOptions(
         intrinsics=settings.intrinsics,
         fov_deg=settings.fov_deg,
         clip_seconds=settings.clip_seconds,
         overlap_seconds=settings.overlap_seconds,
+        mano=settings.mano,
+        **named,
     )
     result = label_motion(video, options)
     for name, seconds in result.timings.items():

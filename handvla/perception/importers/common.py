@@ -1,0 +1,69 @@
+"""What the upstream-result readers share: their error, checked numeric arrays, rotation clean-up."""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: Largest orthonormality error ``|RᵀR - I|`` accepted from a file's rotation (float32 files round at
+#: about 1e-7; a matrix further off is not a rotation).
+MAX_ROTATION_ERROR = 1e-3
+
+
+class UpstreamFormatError(ValueError):
+    """A file of an upstream tool that cannot be used (the message names the file and the problem)."""
+
+
+def numeric(value: Any, shape: tuple[int | None, ...], what: str, source: Path | str) -> np.ndarray:
+    """``value`` as a finite float64 array of ``shape`` (None: any length), else `UpstreamFormatError`."""
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise UpstreamFormatError(f"{source}: {what} is not numeric") from None
+    if array.ndim != len(shape) or any(
+        s is not None and s != n for s, n in zip(shape, array.shape, strict=True)
+    ):
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise UpstreamFormatError(f"{source}: {what} has shape {array.shape}, expected {want}")
+    if not np.isfinite(array).all():
+        raise UpstreamFormatError(f"{source}: {what} holds NaN or infinite values")
+    return array
+
+
+def clean_rotations(R: np.ndarray, what: str, source: Path | str) -> np.ndarray:
+    """Rotations ``(..., 3, 3)`` projected onto SO(3) (a float32 file's rounding removed); a matrix that
+    is not a rotation to within `MAX_ROTATION_ERROR` is an `UpstreamFormatError`."""
+    R = np.asarray(R, dtype=np.float64)
+    err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-1, -2)) if R.size else np.zeros(0)
+    if np.any(err > MAX_ROTATION_ERROR) or np.any(np.linalg.det(R) <= 0):
+        raise UpstreamFormatError(f"{source}: {what} holds matrices that are not rotations")
+    u, _, vt = np.linalg.svd(R)
+    return u @ vt
+
+
+def npz_array_shape(path: Path, key: str) -> tuple[int, ...]:
+    """The shape of array ``key`` of an ``.npz`` without reading its data (MegaSaM's ``images`` are
+    large)."""
+    with zipfile.ZipFile(path) as archive, archive.open(f"{key}.npy") as handle:
+        version = np.lib.format.read_magic(handle)
+        read = (
+            np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        )
+        shape, _, _ = read(handle)
+    return tuple(int(n) for n in shape)
+
+
+def open_npz(path: Path) -> np.lib.npyio.NpzFile:
+    """``np.load`` of an ``.npz`` without pickles; errors name the file."""
+    if not path.is_file():
+        raise UpstreamFormatError(f"{path}: no such file")
+    try:
+        archive = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, zipfile.BadZipFile) as err:
+        raise UpstreamFormatError(f"{path}: not a readable .npz ({err})") from None
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise UpstreamFormatError(f"{path}: a single array, not an .npz archive of named arrays")
+    return archive

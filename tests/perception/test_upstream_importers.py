@@ -1,0 +1,274 @@
+"""Importers of HaWoR / MegaSaM / MoGe-2 / DroidCalib results: upstream-format files written from a
+known episode (the official example and a generated one) are read back to the original."""
+
+from __future__ import annotations
+
+import json
+
+import joblib
+import numpy as np
+import pytest
+from upstream_formats import (
+    episode_cam_hands,
+    hawor_params,
+    mano_joints,
+    megasam_size,
+    rebased,
+    write_hawor,
+    write_hawor_world,
+    write_megasam,
+)
+
+from handvla.episodes import make_synthetic_episode, read_episode
+from handvla.geometry import geodesic_angle, invert_se3, resize_intrinsics
+from handvla.hands import make_synthetic_mano
+from handvla.perception.importers import (
+    UpstreamFormatError,
+    megasam_frame_size,
+    megasam_intrinsics,
+    read_droidcalib,
+    read_hawor_cam_space,
+    read_hawor_slam,
+    read_hawor_world_space,
+    read_megasam,
+    read_moge_intrinsics,
+)
+from handvla.perception.importers.hawor import load_hawor_hands
+from handvla.perception.importers.joblib_arrays import load_joblib_arrays
+
+MM = 1e-3
+DEG = 0.01
+
+
+@pytest.fixture(scope="module")
+def mano():
+    return make_synthetic_mano(np.random.default_rng(7))
+
+
+def synthetic_episode():
+    ep = make_synthetic_episode(40, seed=3, both_hands=True, unkept_frames=(5, 6, 20))
+    return ep, {
+        "left": np.random.default_rng(1).normal(0, 1.0, 10),
+        "right": np.random.default_rng(2).normal(0, 1.0, 10),
+    }
+
+
+def angle_deg(A, B):
+    return np.degrees(geodesic_angle(A, B))
+
+
+def check_hands(imported, hands, mano, num_frames):
+    for side, hand in hands.items():
+        got = imported[side]
+        k = hand.kept
+        assert got.valid.shape == (num_frames,) and np.array_equal(got.valid, k), side
+        if not k.any():
+            continue
+        assert angle_deg(got.global_orient[k], hand.global_orient[k]).max() <= DEG
+        assert angle_deg(got.hand_pose[k], hand.hand_pose[k]).max() <= DEG
+        assert np.abs(got.wrist[k] - hand.wrist[k]).max() <= MM
+        assert np.allclose(got.betas[k], hand.beta)
+        # the joints are those of HaWoR's own MANO (MANO_LEFT for the left hand) with its parameters
+        p = hawor_params(hand, side, mano)
+        expected = mano_joints(mano, side, p["root"][k], p["pose"][k], p["transl"][k], p["betas"][k])
+        kin = ~np.isnan(expected[0, :, 0])
+        assert kin.sum() == 16
+        assert np.abs(got.joints[k][:, kin] - expected[:, kin]).max() <= MM
+
+
+def test_hawor_cam_space_round_trip_generated(tmp_path, mano):
+    ep, betas = synthetic_episode()
+    hands = episode_cam_hands(ep, betas)
+    assert hands["left"].kept.any() and hands["right"].kept.any()
+    write_hawor(tmp_path, hands, mano, focal=700.0)
+    raw = read_hawor_cam_space(tmp_path)
+    assert np.array_equal(raw["right"].frames, np.flatnonzero(hands["right"].kept))
+    check_hands(load_hawor_hands(tmp_path, mano, ep.num_frames, 30.0), hands, mano, ep.num_frames)
+
+
+def test_hawor_cam_space_round_trip_official(tmp_path, mano, example_episode_path):
+    ep = read_episode(example_episode_path)
+    hands = episode_cam_hands(ep, {"right": np.linspace(-1, 1, 10)})
+    write_hawor(tmp_path, hands, mano, focal=654.97)
+    check_hands(load_hawor_hands(tmp_path, mano, ep.num_frames, 30.0), hands, mano, ep.num_frames)
+
+
+def test_hawor_left_hand_is_the_mirror_of_the_right(mano):
+    """HaWoR's left hand, y/z-flipped MANO_LEFT parameters, is the x-mirror of the right hand HaWoR's
+    network saw in the mirrored crop: the importer's VITRA left hand is exactly that mirror image."""
+    from handvla.hands.sides import mirror_points
+    from handvla.perception.importers import HaworHand, hawor_to_vitra
+
+    rng = np.random.default_rng(4)
+    T = 6
+    from handvla.geometry import axis_angle_to_matrix, random_rotations
+
+    root_r = random_rotations(T, rng)
+    pose_r = axis_angle_to_matrix(rng.normal(0, 0.3, (T, 15, 3)))
+    transl_r = rng.normal(0, 0.2, (T, 3)) + [0, 0, 0.6]
+    betas = np.tile(rng.normal(0, 1, 10), (T, 1))
+    flip = lambda R: axis_angle_to_matrix(  # noqa: E731  (HaWoR: negate y and z of the axis-angle)
+        __import__("handvla.geometry", fromlist=["x"]).matrix_to_axis_angle(R) * [1, -1, -1]
+    )
+    right = mano_joints(mano, "right", root_r, pose_r, transl_r, betas)
+    left_params = HaworHand(np.arange(T), flip(root_r), flip(pose_r), np.zeros((T, 3)), betas)
+    left = hawor_to_vitra(left_params, "left", mano)
+    # shift so both wrists coincide up to the mirror, then compare the kinematic joints
+    kin = ~np.isnan(right[0, :, 0])
+    mirrored = mirror_points(right[:, kin] - right[:, :1])
+    assert np.abs((left.joints - left.joints[:, :1])[:, kin] - mirrored).max() <= 1e-9
+
+
+def test_hawor_world_space_and_slam(tmp_path, mano):
+    ep, betas = synthetic_episode()
+    hands = episode_cam_hands(ep, betas)
+    write_hawor(tmp_path, hands, mano, focal=700.0)
+    c2w = invert_se3(ep.extrinsics)
+    write_hawor_world(tmp_path, hands, mano, c2w, scale=2.5)
+    slam = read_hawor_slam(next((tmp_path / "SLAM").glob("*.npz")))
+    assert np.abs(slam.c2w[:, :3, 3] - c2w[:, :3, 3]).max() <= 1e-6
+    assert angle_deg(slam.c2w[:, :3, :3], c2w[:, :3, :3]).max() <= DEG
+    world = read_hawor_world_space(tmp_path / "world_space_res.pth")
+    assert np.array_equal(world["left"].frames, np.flatnonzero(hands["left"].kept))
+    infilled = load_hawor_hands(tmp_path, mano, ep.num_frames, 30.0, infilled=True)
+    # frames HaWoR's infiller filled between detections come back too; compare the detected ones
+    for side in ("left", "right"):
+        k = hands[side].kept
+        span = np.zeros_like(k)
+        idx = np.flatnonzero(k)
+        span[idx.min() : idx.max() + 1] = True
+        assert np.array_equal(infilled[side].valid, span & np.isin(np.arange(len(k)), world[side].frames))
+    check_hands(infilled, hands, mano, ep.num_frames)
+
+
+def test_hawor_frames_follow_the_30_fps_extraction(tmp_path, mano):
+    ep, betas = synthetic_episode()
+    hands = episode_cam_hands(ep, betas)
+    write_hawor(tmp_path, hands, mano, focal=700.0)
+    # a 15 fps video of 20 decoded frames: decoded frame j is HaWoR frame 2j
+    got = load_hawor_hands(tmp_path, mano, 20, 15.0)
+    assert np.array_equal(got["right"].valid, hands["right"].kept[::2])
+    assert (
+        np.abs(got["right"].wrist[got["right"].valid] - hands["right"].wrist[::2][got["right"].valid]).max()
+        <= MM
+    )
+    with pytest.raises(UpstreamFormatError, match="beyond the video"):
+        load_hawor_hands(tmp_path, mano, 10, 30.0)
+
+
+def test_hawor_bad_files(tmp_path, mano):
+    with pytest.raises(UpstreamFormatError, match="no cam_space"):
+        read_hawor_cam_space(tmp_path)
+    folder = tmp_path / "cam_space" / "1"
+    folder.mkdir(parents=True)
+    (folder / "3_5.json").write_text(json.dumps({"init_root_orient": [[np.eye(3).tolist()] * 2]}))
+    with pytest.raises(UpstreamFormatError, match=r"3_5\.json: missing"):
+        read_hawor_cam_space(tmp_path)
+    chunk = {
+        "init_root_orient": [[np.eye(3).tolist()] * 2], "init_hand_pose": [[[np.eye(3).tolist()] * 15] * 2],
+        "init_trans": [[[0, 0, 1]] * 2], "init_betas": [[[0] * 10] * 2],
+    }  # fmt: skip
+    (folder / "3_5.json").write_text(json.dumps(chunk))
+    with pytest.raises(
+        UpstreamFormatError, match=r"init_root_orient has shape \(1, 2, 3, 3\), expected \(1, 3, 3, 3\)"
+    ):
+        read_hawor_cam_space(tmp_path)
+
+
+def test_joblib_reader_refuses_code(tmp_path):
+    class Evil:
+        def __reduce__(self):
+            return (print, ("ran",))
+
+    joblib.dump([Evil()], tmp_path / "evil.pth")
+    with pytest.raises(UpstreamFormatError, match=r"refused to load 'builtins\.print'"):
+        load_joblib_arrays(tmp_path / "evil.pth")
+    joblib.dump([np.array([object()])], tmp_path / "objects.pth")
+    with pytest.raises(UpstreamFormatError, match="NumpyArrayWrapper state"):
+        load_joblib_arrays(tmp_path / "objects.pth")
+    joblib.dump([np.arange(3.0)], tmp_path / "z.pth", compress=3)
+    with pytest.raises(UpstreamFormatError, match="not an uncompressed joblib pickle"):
+        load_joblib_arrays(tmp_path / "z.pth")
+
+
+def test_megasam_round_trip_official(tmp_path, example_episode_path):
+    ep = read_episode(example_episode_path)
+    size = (368, 480)  # the clip's frames, which MegaSaM got
+    K = resize_intrinsics(ep.intrinsics, size)
+    path = write_megasam(tmp_path / "clip_droid.npz", ep.extrinsics, K, size, scale=0.37)
+    res = read_megasam(path)
+    assert res.frame_size == megasam_size(size)[1] == megasam_frame_size(size)[1]
+    assert np.abs(megasam_intrinsics(res, size) - K).max() <= 1e-9 * K.max()
+    ext = res.extrinsics()
+    ref = rebased(ep.extrinsics)
+    got = rebased(ext)
+    assert angle_deg(got[:, :3, :3], ref[:, :3, :3]).max() <= DEG
+    # MegaSaM's translations are in its own units: after the stated scale (0.37 units per metre)
+    assert np.abs(got[:, :3, 3] / 0.37 - ref[:, :3, 3]).max() <= MM
+
+
+def test_megasam_recognised_by_keys(tmp_path):
+    np.savez(
+        tmp_path / "whatever.npz",
+        images=np.zeros((2, 8, 8, 3), np.uint8),
+        cam_c2w=np.tile(np.eye(4), (2, 1, 1)),
+    )
+    with pytest.raises(
+        UpstreamFormatError, match=r"not a MegaSaM result \(missing \['depths', 'intrinsic'\]"
+    ):
+        read_megasam(tmp_path / "whatever.npz")
+    ep = make_synthetic_episode(12, seed=1)
+    size = (240, 320)
+    path = write_megasam(
+        tmp_path / "a.npz",
+        ep.extrinsics,
+        np.diag([300.0, 300.0, 1.0]) + [[0, 0, 160], [0, 0, 120], [0, 0, 0]],
+        size,
+        1.0,
+    )
+    # MegaSaM's frames keep the area, so any 4:3 video gives the same frames; a 16:9 one does not
+    assert megasam_intrinsics(read_megasam(path), (480, 640))[0, 0] == pytest.approx(600.0)
+    with pytest.raises(UpstreamFormatError, match="not those of a 640x360 video"):
+        megasam_intrinsics(read_megasam(path), (360, 640))
+
+
+def test_moge_intrinsics(tmp_path):
+    size = (368, 480)
+    (tmp_path / "fov.json").write_text(json.dumps({"fov_x": 95.0, "fov_y": 80.0}))
+    K = read_moge_intrinsics(tmp_path / "fov.json", size)
+    assert K[0, 0] == pytest.approx(480 / (2 * np.tan(np.radians(47.5))))
+    assert K[1, 1] == pytest.approx(368 / (2 * np.tan(np.radians(40.0))))
+    assert (K[0, 2], K[1, 2]) == (240.0, 184.0)
+    # per-frame infer() outputs: normalised intrinsics, combined by their median
+    Kn = np.array([[0.55, 0, 0.5], [0, 0.72, 0.5], [0, 0, 1]])
+    np.savez(tmp_path / "moge.npz", intrinsics=np.stack([Kn, Kn * [[1.02], [1.0], [1]], Kn]))
+    K = read_moge_intrinsics(tmp_path / "moge.npz", size)
+    assert np.allclose(K, [[0.55 * 480, 0, 240], [0, 0.72 * 368, 184], [0, 0, 1]])
+    frames = tmp_path / "frames"
+    for i, fov in enumerate((60.0, 62.0, 61.0)):
+        (frames / f"{i:04d}").mkdir(parents=True)
+        (frames / f"{i:04d}" / "fov.json").write_text(json.dumps({"fov_x": fov, "fov_y": 50.0}))
+    assert read_moge_intrinsics(frames, size)[0, 0] == pytest.approx(480 / (2 * np.tan(np.radians(30.5))))
+    np.savez(tmp_path / "px.npz", intrinsics=np.array([[300.0, 0, 240], [0, 300, 184], [0, 0, 1]]))
+    with pytest.raises(UpstreamFormatError, match="normalised"):
+        read_moge_intrinsics(tmp_path / "px.npz", size)
+
+
+def test_droidcalib_output(tmp_path):
+    text = (
+        "################################\nInitial intrinsics:\n"
+        "fx = 424.0, fy = 424.0, ppx = 240.0, ppy = 184.0\n"
+        "Estimated intrinsics:\nfx = 218.31, fy = 219.02, ppx = 241.10, ppy = 183.20\n"
+    )
+    (tmp_path / "out.txt").write_text(text)
+    cam = read_droidcalib(tmp_path / "out.txt")
+    assert np.allclose(cam.K, [[218.31, 0, 241.10], [0, 219.02, 183.20], [0, 0, 1]]) and cam.xi == 0
+    (tmp_path / "mei.txt").write_text(
+        "Estimated intrinsics:\nfx = 300.00, fy = 301.00, ppx = 240.00, ppy = 180.00, xi = 0.812\n"
+    )
+    assert read_droidcalib(tmp_path / "mei.txt").xi == pytest.approx(0.812)
+    (tmp_path / "c.json").write_text(json.dumps({"fx": 200, "fy": 201, "ppx": 240, "ppy": 184}))
+    assert read_droidcalib(tmp_path / "c.json").K[1, 1] == 201
+    (tmp_path / "bad.txt").write_text("no numbers here")
+    with pytest.raises(UpstreamFormatError, match=r"bad\.txt: no 'fx = \.\.\."):
+        read_droidcalib(tmp_path / "bad.txt")
