@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from handvla.perception.handedness import box_iou, mirror_vote, unmirror
-from handvla.perception.mediapipe_hands import open_landmarker, run_landmarker
+from handvla.perception.mediapipe_hands import crop_square, open_landmarker, run_landmarker, shifted
 from handvla.perception.protocols import HandObservation
 
 ENOUGH_HANDS = 2
@@ -50,10 +50,6 @@ VERIFY_CROP = 2.0
 CANDIDATE_CONFIDENCE = 0.1
 PART_SIZE = 0.5
 VERIFY_SIDE_SCORE = 0.8
-
-
-def _shifted(obs: HandObservation, dx: float, dy: float) -> HandObservation:
-    return replace(obs, keypoints_2d=obs.keypoints_2d + np.array([dx, dy]))
 
 
 def _unrotated(obs: HandObservation, quarter_turns: int, size: tuple[int, int]) -> HandObservation:
@@ -90,22 +86,12 @@ def tile_windows(
     return [(x, y, side) for y in starts(h) for x in starts(w)]
 
 
-def _crop(image: np.ndarray, x0: int, y0: int, side: int) -> np.ndarray:
-    """The ``side``-pixel square at ``(x0, y0)``, zero-padded where it leaves the image."""
-    h, w = image.shape[:2]
-    out = np.zeros((side, side, 3), dtype=np.uint8)
-    xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + side, w), min(y0 + side, h)
-    if xb > xa and yb > ya:
-        out[ya - y0 : yb - y0, xa - x0 : xb - x0] = image[ya:yb, xa:xb]
-    return out
-
-
 def _verify(landmarker, image: np.ndarray, candidate: HandObservation) -> HandObservation | None:
     """The candidate found again in a crop framing it (module docstring, step 4), or None."""
     lo, hi = candidate.keypoints_2d.min(0), candidate.keypoints_2d.max(0)
     side = int(np.ceil(VERIFY_CROP * max(float((hi - lo).max()), 8.0)))
     x0, y0 = (np.round((lo + hi) / 2.0) - side // 2).astype(int)
-    found = [_shifted(h, x0, y0) for h in _voted(landmarker, _crop(image, int(x0), int(y0), side))]
+    found = [shifted(h, x0, y0) for h in _voted(landmarker, crop_square(image, int(x0), int(y0), side))]
     ious = [box_iou(h.keypoints_2d, candidate.keypoints_2d) for h in found]
     if not ious or max(ious) < MERGE_IOU:
         return None
@@ -156,7 +142,7 @@ def search_hands(
         for scale in TILE_SCALES:
             for x0, y0, side in tile_windows(size, scale):
                 tile = np.ascontiguousarray(image[y0 : y0 + side, x0 : x0 + side])
-                candidates += [_shifted(h, x0, y0) for h in run_landmarker(seeker, tile)]
+                candidates += [shifted(h, x0, y0) for h in run_landmarker(seeker, tile)]
         merged: list[HandObservation] = []
         for candidate in sorted(candidates, key=lambda h: -h.score):
             if not _overlaps(candidate, hands + merged):

@@ -13,21 +13,43 @@ HaWoR kitchen clip 21 of 121 frames change — frames 35-49 and 105-108, where M
 hands "Right" and the left one was dropped (or kept as the right hand), now have both (checked by eye
 on frame 40: the left hand, with the wristwatch, is on the left); frame 119 (the watch hand, alone and
 labelled "Left") joins the right hand's track and is turned right, wrongly.
+
+**Track-driven search** (`follow_tracks`): the detector of a video loses hands it found a frame before
+(motion blur, a hand turning side on, a grasp hiding the palm). Each track is followed beyond its ends,
+forwards from its last frame and backwards from its first, and into its gaps from both sides: the box
+of the frame to search is the neighbour's keypoint box moved by the track's last per-frame motion (the
+box of the two nearest members), and a square crop `FOLLOW_CROP` times its longer side is searched with
+the landmark model on its own (``detect_crop``). A hand found there is kept when its keypoint box
+overlaps the predicted one (IoU >= `FOLLOW_IOU`) and no hand of that frame overlaps it already; it
+then becomes the neighbour of the next step. Rules:
+
+* **birth**: only the detector's own detections start tracks; a followed hand extends a track, never
+  starts one (so the search cannot invent a hand where the detector saw none);
+* **death**: a track is followed until the crop search fails once, for at most `FOLLOW_FRAMES` frames
+  past its ends (the longest stretch the track keeps a prediction meaningful without a detection);
+* **identity**: links may skip up to ``max_gap`` missing frames (`link_tracks`), and followed hands fill
+  the gaps, so a hand absent for a while and back near its predicted box keeps its track, hence its
+  side.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+import itertools
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from handvla.perception.handedness import log_odds_right
+from handvla.perception.handedness import box_iou, log_odds_right
 from handvla.perception.protocols import HandObservation
 
 PALM = (0, 5, 9, 13, 17)
+FOLLOW_CROP = 2.0
+FOLLOW_IOU = 0.3
+FOLLOW_FRAMES = 30
+DetectCrop = Callable[[int, np.ndarray], list[HandObservation]]
 
 
 @dataclass
@@ -86,4 +108,71 @@ def stable_sides(
             obs = dataclasses.replace(frames[t][i], side=side)
             if side not in out[t] or obs.score > out[t][side].score:
                 out[t][side] = obs
+    return out
+
+
+def _box(obs: HandObservation) -> np.ndarray:
+    """``(x0, y0, x1, y1)`` of the keypoints."""
+    return np.concatenate([obs.keypoints_2d.min(0), obs.keypoints_2d.max(0)])
+
+
+def _box_points(box: np.ndarray) -> np.ndarray:
+    return np.array([box[:2], box[2:]])
+
+
+def _search(
+    detect_crop: DetectCrop, t: int, box: np.ndarray, taken: Sequence[HandObservation]
+) -> HandObservation | None:
+    """The hand found in frame ``t`` in a crop around the predicted ``box``, or None (module
+    docstring)."""
+    centre, side = (box[:2] + box[2:]) / 2.0, FOLLOW_CROP * max(float((box[2:] - box[:2]).max()), 8.0)
+    window = np.concatenate([centre - side / 2.0, centre + side / 2.0])
+    best, best_iou = None, FOLLOW_IOU
+    for obs in detect_crop(t, window):
+        iou = box_iou(obs.keypoints_2d, _box_points(box))
+        if iou >= best_iou and not any(
+            box_iou(obs.keypoints_2d, h.keypoints_2d) >= FOLLOW_IOU for h in taken
+        ):
+            best, best_iou = obs, iou
+    return best
+
+
+def follow_tracks(
+    frames: Sequence[Sequence[HandObservation]],
+    detect_crop: DetectCrop,
+    gate: float = 1.0,
+    max_gap: int = 5,
+    max_follow: int = FOLLOW_FRAMES,
+) -> list[list[HandObservation]]:
+    """``frames`` with the hands the track-driven search adds (module docstring).
+
+    Args:
+        frames: per frame the detector's hands.
+        detect_crop: ``(t, window)`` -> the hands found in frame ``t`` inside ``window = (x0, y0, x1, y1)``
+            (pixels of the frame; the window may leave the frame), in the frame's pixels.
+        gate, max_gap: as for `link_tracks`.
+        max_follow: the most frames a track is followed past each of its ends.
+
+    Returns:
+        Per frame the detector's hands followed by those found by the search.
+    """
+    out = [list(hands) for hands in frames]
+    T = len(frames)
+    for members in link_tracks(frames, gate, max_gap):
+        seen = {t: frames[t][i] for t, i in members}
+        times = sorted(seen)
+        starts = [(times[0], -1, times[0] - max_follow), (times[-1], 1, times[-1] + max_follow)]
+        gaps = [(a, b) for a, b in itertools.pairwise(times) if b - a > 1]
+        starts += [(a, 1, b) for a, b in gaps] + [(b, -1, a) for a, b in gaps]
+        for t0, step, stop in starts:
+            prev, cur = seen.get(t0 - step), seen[t0]
+            t = t0 + step
+            while 0 <= t < T and t != stop and t not in seen:
+                motion = (_box(cur) - _box(prev)) if prev is not None else np.zeros(4)
+                found = _search(detect_crop, t, _box(cur) + motion, out[t])
+                if found is None:
+                    break
+                out[t].append(found)
+                seen[t] = found
+                prev, cur, t = cur, found, t + step
     return out

@@ -18,6 +18,12 @@ into tracks and each track keeps one side (`handvla.perception.hand_tracks`), so
 for a few frames does not swap the hands. Single images (`detect_image`) vote with the mirrored image
 instead (`handvla.perception.handedness`).
 
+**Track-driven search.** After the VIDEO-mode pass, every track is followed where the detector lost
+it (`handvla.perception.hand_tracks.follow_tracks`: past its ends, forwards and backwards, and into its
+gaps), each step one IMAGE-mode landmarker call on a square crop around the box the neighbouring frames
+predict; the sides are decided per track afterwards. Cost: one call per followed frame plus one failed
+call at each end of each track and gap, nothing on frames whose hands the detector kept.
+
 **Thresholds.** Detection / presence / tracking confidence 0.3: 20/25 right-hand frames on the example
 against 16/25 at 0.5; the rare extra hand it adds is removed later as a short track island.
 """
@@ -25,6 +31,7 @@ against 16/25 at 0.5; the rare extra hand it adds is removed later as a short tr
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import subprocess
 import sys
@@ -35,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from handvla.perception.hand_tracks import stable_sides
+from handvla.perception.hand_tracks import follow_tracks, stable_sides
 from handvla.perception.handedness import mirror_vote as vote_with_mirror
 from handvla.perception.native_logs import quiet_native_logs
 from handvla.perception.protocols import HandDetections, HandObservation
@@ -121,17 +128,25 @@ class MediaPipeHands:
 
     def __call__(self, frames: Iterable[np.ndarray], fps: float) -> HandDetections:
         found: list[list[HandObservation]] = []
-        size = (0, 0)
+        images = [np.ascontiguousarray(frame) for frame in frames]
+        size = images[0].shape[:2] if images else (0, 0)
         fps = float(fps) if fps and fps > 0 else 30.0
         with open_landmarker(self.model_path, self.confidence, self.num_hands, video=True) as landmarker:
             last_ms = -1
-            for t, frame in enumerate(frames):
-                frame = np.ascontiguousarray(frame)
-                size = frame.shape[:2]
+            for t, frame in enumerate(images):
                 ms = max(int(round(t * 1000.0 / fps)), last_ms + 1)
                 last_ms = ms
                 found.append(run_landmarker(landmarker, frame, ms))
-        return HandDetections(frames=stable_sides(found), image_size=(int(size[0]), int(size[1])))
+        with open_landmarker(self.model_path, self.confidence, self.num_hands) as still:
+
+            def detect_crop(t: int, window: np.ndarray) -> list[HandObservation]:
+                x0, y0 = int(np.floor(window[0])), int(np.floor(window[1]))
+                side = max(int(np.ceil(max(window[2] - window[0], window[3] - window[1]))), 8)
+                crop = crop_square(images[t], x0, y0, side)
+                return [shifted(h, x0, y0) for h in run_landmarker(still, crop)]
+
+            followed = follow_tracks(found, detect_crop)
+        return HandDetections(frames=stable_sides(followed), image_size=(int(size[0]), int(size[1])))
 
 
 @contextlib.contextmanager
@@ -176,6 +191,21 @@ def run_landmarker(
         else:
             result = landmarker.detect_for_video(image, timestamp_ms)
     return _hands(result, image_rgb.shape[:2])
+
+
+def crop_square(image: np.ndarray, x0: int, y0: int, side: int) -> np.ndarray:
+    """The ``side``-pixel square of an RGB image at ``(x0, y0)``, zero-padded where it leaves the image."""
+    h, w = image.shape[:2]
+    out = np.zeros((side, side, 3), dtype=np.uint8)
+    xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + side, w), min(y0 + side, h)
+    if xb > xa and yb > ya:
+        out[ya - y0 : yb - y0, xa - x0 : xb - x0] = image[ya:yb, xa:xb]
+    return out
+
+
+def shifted(obs: HandObservation, dx: float, dy: float) -> HandObservation:
+    """``obs`` with its keypoints moved by ``(dx, dy)`` pixels (a crop's hand in the image's pixels)."""
+    return dataclasses.replace(obs, keypoints_2d=obs.keypoints_2d + np.array([dx, dy]))
 
 
 def _hands(result, size: tuple[int, int]) -> list[HandObservation]:

@@ -1,6 +1,6 @@
 import numpy as np
 
-from handvla.perception.hand_tracks import link_tracks, stable_sides
+from handvla.perception.hand_tracks import PALM, follow_tracks, link_tracks, stable_sides
 from handvla.perception.protocols import HandObservation
 
 
@@ -50,3 +50,62 @@ def test_two_tracks_claiming_one_side_keep_the_more_confident():
     frames = [[_hand(100, 100, "right", 0.95), _hand(400, 100, "right", 0.7)] for _ in range(4)]
     out = stable_sides(frames)
     assert all(set(h) == {"right"} and h["right"].score == 0.95 for h in out)
+
+
+def _crop_finder(truth: dict[int, HandObservation], calls: list[int] | None = None):
+    """A crop search that finds the true hand of a frame when its palm centre is inside the window."""
+
+    def detect_crop(t: int, window: np.ndarray) -> list[HandObservation]:
+        if calls is not None:
+            calls.append(t)
+        hand = truth.get(t)
+        if hand is None:
+            return []
+        x, y = hand.keypoints_2d[list(PALM)].mean(0)
+        inside = window[0] <= x <= window[2] and window[1] <= y <= window[3]
+        return [hand] if inside else []
+
+    return detect_crop
+
+
+def test_a_track_is_followed_through_the_frames_the_detector_loses():
+    T = 14
+    truth = {t: _hand(100 + 6 * t, 200, "right") for t in range(T)}
+    lost = {0, 1, 5, 6, 7, 11, 12, 13}  # before its first, inside a gap, after its last detection
+    frames = [[] if t in lost else [truth[t]] for t in range(T)]
+    followed = follow_tracks(frames, _crop_finder(truth))
+    assert all(len(hands) == 1 for hands in followed)
+    assert len(link_tracks(followed)) == 1
+    out = stable_sides(followed)
+    assert all(set(hands) == {"right"} for hands in out)
+
+
+def test_the_search_invents_no_hand():
+    """Only tracks the detector started are followed: an empty clip stays empty (no crop is searched),
+    and a hand elsewhere than the prediction is not taken."""
+    calls: list[int] = []
+    truth = {t: _hand(500, 400, "left") for t in range(8)}  # a hand the detector never saw
+    assert follow_tracks([[] for _ in range(8)], _crop_finder(truth, calls)) == [[] for _ in range(8)]
+    assert calls == []
+    frames = [[_hand(100, 100, "right")], [], []]
+    followed = follow_tracks(frames, _crop_finder({1: _hand(400, 400, "right"), 2: _hand(100, 100, "right")}))
+    assert [len(h) for h in followed] == [1, 0, 0]  # the far hand is refused, and the track dies there
+
+
+def test_a_track_stops_after_max_follow_frames():
+    truth = {t: _hand(100 + 2 * t, 100, "right") for t in range(20)}
+    frames = [[truth[0]]] + [[] for _ in range(19)]
+    followed = follow_tracks(frames, _crop_finder(truth), max_follow=5)
+    assert [len(h) for h in followed] == [1] * 5 + [0] * 15
+
+
+def test_a_hand_back_after_a_gap_keeps_its_identity():
+    """Hidden for 4 frames (neither the detector nor the crop search finds it), then back with two
+    frames labelled "left" at low confidence: one track, one side."""
+    seen = [_hand(100 + 3 * t, 100, "right", 0.95) for t in range(5)]
+    back = [_hand(130 + 3 * t, 100, "left" if t < 2 else "right", 0.6) for t in range(5)]
+    frames = [[h] for h in seen] + [[] for _ in range(4)] + [[h] for h in back]
+    followed = follow_tracks(frames, lambda t, window: [])
+    assert len(link_tracks(followed)) == 1
+    out = stable_sides(followed)
+    assert [set(h) for h in out] == [{"right"}] * 5 + [set()] * 4 + [{"right"}] * 5
