@@ -40,9 +40,9 @@ every view: on the example photo 0002.jpg (hand seen from above, fingers curled)
 steps are within ~1 cm of the annotation's, and the ray lift turns its wrist orientation error from
 5.8° into 23.5°. The single-image state (`handvla.perception.single_image`) therefore starts from the
 palm lift and fits the kinematic hand of `handvla.hands.keypoint_fit` to the keypoints. That fit is not
-used here: on the example clip it places the hand 20 cm too far (MediaPipe's 2D palm is 0.8 times the
-annotation's projected palm in the second half of the clip, so a hand of adult size must be farther)
-and turns the wrist 46° off, though its fingers are closer (20.1° against 25.4°).
+used here: on the example clip MediaPipe's 2D palm is smaller than the annotation's projected palm, so a
+hand of adult size is placed much farther and flatter than annotated, and the wrist orientation follows
+(`benchmarks/motion_accuracy.py` with `lift_track` replaced by the fit shows it).
 
 **Rotations.** `solve_ik` (prior "mean", i.e. swing-only with the default skeleton) gives
 ``global_orient`` and ``hand_pose``; the episode joints are the skeleton's forward kinematics from them

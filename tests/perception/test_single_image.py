@@ -1,13 +1,20 @@
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from handvla.episodes.npy_io import decode_episode_bytes
-from handvla.geometry import intrinsics_from_fov
+from handvla.geometry import intrinsics_from_fov, intrinsics_matrix, project
+from handvla.hands.keypoint_fit import HAND_SIZE_LOG_SD
 from handvla.inference.state_file import load_image, parse_state_dict
 from handvla.perception.mediapipe_hands import HandModelError, detect_image, hand_landmarker_model
-from handvla.perception.single_image import DEFAULT_FOV_X_DEG, NoHandError, estimate_hand_state
+from handvla.perception.single_image import (
+    DEFAULT_FOV_X_DEG,
+    NoHandError,
+    estimate_hand_state,
+    estimate_hands,
+)
 from handvla.video import VideoReader
 
 
@@ -114,3 +121,33 @@ def test_bad_inputs():
         estimate_hand_state(np.zeros((10, 10), np.uint8))
     with pytest.raises(ValueError, match="degrees"):
         estimate_hand_state(np.zeros((10, 10, 3), np.uint8), fov_x_deg=0.9)
+
+
+def test_interhand_hands_with_their_true_camera_come_back_near_their_depth(shared_file):
+    """InterHand2.6M studio frames with their own K: each hand found and paired with an annotated one
+    (wrist within a quarter of its size) has the annotation's wrist depth within the anthropometric
+    spread of hand sizes (two standard deviations) plus the keypoints' share, and a plausible shape."""
+    root = shared_file("hand_images/interhand2.6m/test_interhand2.6m_data.json").parent
+    data = json.loads((root / "test_interhand2.6m_data.json").read_text())
+    cameras = json.loads((root / "test_interhand2.6m_camera.json").read_text())
+    joints = json.loads((root / "test_interhand2.6m_joint_3d.json").read_text())
+    paired = 0
+    for info in data["images"]:
+        cap, cam, frame = str(info["capture"]), info["camera"], str(info["frame_idx"])
+        c = cameras[cap]
+        K = intrinsics_matrix(*c["focal"][cam], *c["princpt"][cam])
+        world = np.asarray(joints[cap][frame]["world_coord"], dtype=np.float64)
+        cam_joints = (world - np.asarray(c["campos"][cam])) @ np.asarray(c["camrot"][cam]).T / 1000.0
+        wrists = cam_joints[[20, 41]]  # InterHand: each hand's wrist is its last joint
+        image, _ = load_image(root / info["file_name"])
+        for hand in estimate_hands(np.asarray(image), K):
+            size = np.linalg.norm(np.ptp(hand.keypoints_2d, axis=0))
+            dist = np.linalg.norm(project(wrists, K) - hand.keypoints_2d[0], axis=1)
+            if dist.min() > 0.25 * size:
+                continue
+            paired += 1
+            true = wrists[int(np.argmin(dist))]
+            assert abs(np.log(hand.joints_cam[0, 2] / true[2])) < 2 * HAND_SIZE_LOG_SD + 0.1
+            reach = np.linalg.norm(hand.joints_cam - hand.joints_cam[0], axis=1).max()
+            assert 0.12 < reach < 0.25  # metres: a hand's wrist-to-fingertip span
+    assert paired >= 1
