@@ -45,7 +45,7 @@ from handvla.geometry import (
 )
 from handvla.inference.execution import HUMAN_HAND, RobotCommand
 
-DEFAULT_INSTRUCTION = "Left hand: None. Right hand: Pick up the cup."
+DEFAULT_TASK = "Pick up the cup."
 #: Start poses in the camera frame: wrists in front of the camera (m), the left hand to the left;
 #: rotations (MANO global orientation, as axis-angle products) turning the palm to the camera and
 #: the fingers up (MANO's canonical hand has its fingers along -x, mirrored for the left, palm -y).
@@ -74,7 +74,8 @@ class SimulatedHand:
     Args:
         embodiment: ``"human"`` or a robot embodiment name / description file (``"xhand"``).
         hands: ``"right"``, ``"left"`` or ``"both"``: the hands that exist (state and action masks).
-        instruction: the instruction every observation carries.
+        instruction: the instruction every observation carries (default: "Pick up the cup." for
+            each simulated hand, "None." for the other).
         log: where `close` writes the trajectory (``.npz``); None: kept in memory only.
         width / height: the observation image (px).
         fov_deg: horizontal field of view (degrees).
@@ -85,7 +86,7 @@ class SimulatedHand:
         self,
         embodiment: str | Embodiment = "human",
         hands: str = "right",
-        instruction: str = DEFAULT_INSTRUCTION,
+        instruction: str | None = None,
         log: str | Path | None = None,
         width: int = 320,
         height: int = 240,
@@ -106,6 +107,9 @@ class SimulatedHand:
             raise ValueError(f"fov_deg must be in (0, 180), got {fov_deg}")
         if int(width) < 16 or int(height) < 16:
             raise ValueError(f"the image must be at least 16 x 16 px, got {width} x {height}")
+        if instruction is None:
+            tasks = {side: DEFAULT_TASK if hands in (side, "both") else "None." for side in SIDES}
+            instruction = f"Left hand: {tasks['left']} Right hand: {tasks['right']}"
         self.instruction = str(instruction)
         self.log_path = None if log is None else Path(log)
         self.gain = float(gain)

@@ -202,6 +202,8 @@ def test_simulated_hand_tracks_with_a_gain():
     assert observation["image"].shape == (240, 320, 3) and observation["image"].dtype == np.uint8
     np.testing.assert_allclose(observation["fov"][0], np.deg2rad(60.0), rtol=1e-6)
     assert observation["state_mask"].tolist() == [False, True]
+    assert observation["instruction"] == "Left hand: None. Right hand: Pick up the cup."
+    assert SimulatedHand(hands="left").instruction == "Left hand: Pick up the cup. Right hand: None."
     moved = SimulatedHand(hands="right")
     moved.position[1] += [0.05, -0.05, 0.0]
     assert not np.array_equal(moved.render(), SimulatedHand(hands="right").render())
