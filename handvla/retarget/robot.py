@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+import os
 import tempfile
 import threading
 from collections.abc import Iterator
@@ -34,6 +35,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from handvla.episodes.errors import one_line
 from handvla.retarget.angle import (
     BUILTIN_MAPS,
     AngleMap,
@@ -110,7 +112,7 @@ def quiet_loader() -> Iterator[None]:
     file it cannot find (kinematic URDFs have none), and it prints notices and nlopt failures."""
     logger = logging.getLogger("dex_retargeting.yourdfpy")
     level = logger.level
-    logger.setLevel(logging.ERROR)
+    logger.setLevel(logging.CRITICAL)
     try:
         with contextlib.redirect_stdout(io.StringIO()):
             yield
@@ -256,12 +258,10 @@ class Retargeter:
     Args:
         hand: a dex-retargeting config path, or the file name of a shipped teleop config.
         urdf_dir: where the config's relative ``urdf_path`` resolves (default ``$HANDVLA_URDF_DIR``).
-        method: ``dexpilot``, ``vector`` or ``angle`` (default: the config's type).
+        method: ``dexpilot``, ``vector``, ``angle`` or ``position`` (default: the config's type).
     """
 
     def __init__(self, hand: str | Path, urdf_dir: str | Path | None = None, method: str | None = None):
-        import os
-
         require_dex_retargeting()
         from dex_retargeting.retargeting_config import RetargetingConfig
 
@@ -269,7 +269,7 @@ class Retargeter:
         try:
             raw = yaml.safe_load(self.config_path.read_text())
         except (OSError, yaml.YAMLError) as err:
-            raise ValueError(f"{self.config_path}: not a readable YAML config ({err})") from None
+            raise ValueError(f"{self.config_path}: not a readable YAML config ({one_line(err)})") from None
         if not isinstance(raw, dict) or not isinstance(raw.get("retargeting"), dict):
             raise ValueError(f"{self.config_path}: no 'retargeting' section (not a dex-retargeting config)")
         cfg = dict(raw["retargeting"])
@@ -291,8 +291,11 @@ class Retargeter:
             with quiet_loader():
                 self.seq_urdf = urdf_model(urdf)
         except Exception as err:  # the URDF parser raises many kinds (lxml, yourdfpy)
-            raise ValueError(f"{urdf}: not a readable URDF ({err})") from None
-        self.fingertips = _fingertips(cfg, source, _root_link(self.seq_urdf, urdf))
+            raise ValueError(f"{urdf}: not a readable URDF ({one_line(err)})") from None
+        try:
+            self.fingertips = _fingertips(cfg, source, _root_link(self.seq_urdf, urdf))
+        except KeyError as err:
+            raise ValueError(f"{source}: its {cfg.get('type')} retargeting section lacks {err}") from None
         self.robot_side = _robot_side(self.config_path, cfg)
         self.scaling = float(cfg.get("scaling_factor", 1.0))
         self.angle_map: AngleMap | None = None

@@ -295,3 +295,33 @@ def test_shipped_offline_position_configs(config, example_episode_path):
     assert r.method == "position" and not any("dummy" in n for n in r.joint_names)
     result = r.run(load_human_hand(example_episode_path))
     assert np.nanmean(result.vector_error) < np.nanmean(result.rest_error)
+
+
+VECTOR = (
+    "retargeting:\n  type: vector\n  urdf_path: {urdf}\n  target_origin_link_names: [palm]\n"
+    "  target_task_link_names: [index_tip]\n  target_link_human_indices: [[0], [8]]\n"
+)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        (
+            "retargeting:\n  type: dexpilot\n  urdf_path: test_hand/test_hand_right.urdf\n",
+            "lacks 'finger_tip_link_names'",
+        ),
+        ("retargeting: [1, 2\n", "not a readable YAML config"),
+        ("hand: 1\n", "no 'retargeting' section"),
+        (VECTOR.format(urdf="broken.urdf"), "not a readable URDF"),
+        ("retargeting:\n  type: vector\n  urdf_path: missing.urdf\n", "missing.urdf not found"),
+    ],
+)
+def test_bad_configs_are_named(tmp_path, hand, text, message):
+    urdf_dir, _ = hand
+    (urdf_dir / "broken.urdf").write_text("not a URDF")
+    config = tmp_path / "bad.yml"
+    config.write_text(text)
+    with pytest.raises(ValueError, match=message) as err:
+        Retargeter(config, urdf_dir)
+    assert str(config) in str(err.value) or "broken.urdf" in str(err.value)
+    assert "\n" not in str(err.value)
