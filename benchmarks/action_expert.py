@@ -9,6 +9,9 @@ Variants, timed interleaved call by call (other processes' load hits them alike)
   modulations once per call; oneDNN-laid-out weights for the per-step linears).
 * ``naive``: ``sample(..., cache_condition=False)``: the official loop's arithmetic in our code, a full
   2N-row DiT forward with every embedding recomputed at each step.
+* ``ours-bfloat16``, ``ours-int8``: the lower-precision options of ``ours``
+  (``linear_precision``; ``--precisions``), each with its largest difference to ``ours`` on the same
+  noise.
 * ``official``: the official ``DiffusionPolicy.sample`` (``--official PATH``: a microsoft/VITRA checkout;
   its DiT needs ``timm`` importable, e.g. ``pip install --target DIR --no-deps timm==0.9.10`` and
   ``PYTHONPATH=DIR``), loaded with the same weights. timm imports torchvision for image code the DiT
@@ -22,7 +25,8 @@ bandwidth (bytes of weights read per call / time) next to this machine's copy ba
 Then the end-to-end latency of ``VLA.predict_action`` with the tiny shipped model.
 
 Usage: ``.venv/bin/python benchmarks/action_expert.py [--official PATH] [--threads 2] [--runs 5]
-[--device cpu|cuda]``. ``--device cuda`` without a CUDA device prints a skip message and exits 0.
+[--device cpu|cuda] [--precisions bfloat16 int8]``. ``--device cuda`` without a CUDA device prints
+a skip message and exits 0.
 """
 
 from __future__ import annotations
@@ -169,6 +173,13 @@ def main() -> None:
     parser.add_argument("--sample-times", type=int, nargs="+", default=[1, 4])
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument(
+        "--precisions",
+        nargs="*",
+        default=["bfloat16", "int8"],
+        choices=["bfloat16", "int8"],
+        help="lower-precision options of ours timed too, with their difference to float32",
+    )
     parser.add_argument("--skip-e2e", action="store_true", help="skip the tiny-model predict_action part")
     args = parser.parse_args()
 
@@ -227,6 +238,18 @@ def main() -> None:
             )
 
         fns: dict[str, Callable[[], torch.Tensor]] = {"ours": ours, "naive": naive}
+        for precision in args.precisions:
+            if precision == "int8" and device.type != "cpu":
+                continue
+
+            def lower(
+                cog=cog, state=state, smask=smask, amask=amask, noise=noise, p=precision
+            ) -> torch.Tensor:
+                return model.sample(
+                    cog, state, smask, amask, args.steps, args.cfg_scale, noise=noise(), linear_precision=p
+                )
+
+            fns[f"ours-{precision}"] = lower
         if policy is not None:
 
             def official(cog=cog, state=state, smask=smask, amask=amask, n=n) -> torch.Tensor:
@@ -239,6 +262,9 @@ def main() -> None:
             reference = fns["official" if policy is not None else "naive"]()
             got = ours()
             diff = (got - reference).abs().max().item()
+            lower_diffs = {
+                name: (fn() - got).abs().max().item() for name, fn in fns.items() if name.startswith("ours-")
+            }
             ms = _time_ms(fns, device, args.warmup, args.runs)
             gemm, attention, rest = profile_split(ours) if device.type == "cpu" else (float("nan"),) * 3
         base = ms["official" if policy is not None else "naive"][0]
@@ -252,6 +278,10 @@ def main() -> None:
                 line += f"  {ours_bytes / (median / 1e3) / 1e9:5.1f} GB/s of weights"
             elif name in ("official", "naive"):
                 line += f"  {official_bytes / (median / 1e3) / 1e9:5.1f} GB/s of weights"
+            elif name in lower_diffs:
+                line += (
+                    f"  max |{name} - ours float32| = {lower_diffs[name]:.2e} (an option, not the default)"
+                )
             print(line)
         if device.type == "cpu":
             print(f"  ours, profiler self time: GEMM {gemm:.0%}, attention {attention:.0%}, rest {rest:.0%}")

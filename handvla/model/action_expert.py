@@ -30,12 +30,14 @@ from torch import Tensor, nn
 from handvla.actions.layout import CHUNK, UNIFIED_ACTION_DIM, UNIFIED_STATE_DIM, LossComponent
 from handvla.model.diffusion import NoiseSchedule, ddim_sample_loop, ddim_steps, diffusion_loss
 from handvla.model.dit_layers import (
+    LINEAR_PRECISIONS,
     ActionEmbedder,
     BlockLinears,
     ConditionEmbedder,
     DiTBlock,
     FinalLayer,
     InferenceLinear,
+    LinearPrecision,
     QKNorm,
     StateEmbedder,
     TimestepEmbedder,
@@ -331,6 +333,7 @@ class ActionExpert(nn.Module):
         generator: torch.Generator | None = None,
         *,
         cache_condition: bool = True,
+        linear_precision: LinearPrecision = "float32",
     ) -> Tensor:
         """DDIM (η = 0) sampling with classifier-free guidance.
 
@@ -348,6 +351,10 @@ class ActionExpert(nn.Module):
                 and run the steps on the inference layout of the weights (default; see the module
                 docstring). ``False`` recomputes everything with :meth:`predict_noise` at every step, as
                 the official loop does (reference/benchmark baseline; same result to float rounding).
+            linear_precision: the weights of the per-step linears on the cached path (`LinearPrecision`):
+                ``float32`` (default, the model's numerics), or the lower-precision options ``bfloat16``
+                and ``int8`` (CPU), whose samples differ from float32 by their rounding (measured by
+                ``benchmarks/action_expert.py --precisions``). Needs ``cache_condition``.
 
         Returns:
             actions ``[N, 16, 192]`` multiplied by the action mask (normalised units). Never drops
@@ -374,7 +381,13 @@ class ActionExpert(nn.Module):
             eps_c, eps_u = eps.chunk(2)
             return eps_u + cfg_scale * (eps_c - eps_u)
 
+        if linear_precision not in LINEAR_PRECISIONS:
+            raise ValueError(
+                f"unknown linear_precision {linear_precision!r}; one of {', '.join(LINEAR_PRECISIONS)}"
+            )
         if not cache_condition:
+            if linear_precision != "float32":
+                raise ValueError("linear_precision other than float32 needs cache_condition=True")
             state2, smask2 = state.repeat(reps, 1), state_mask.repeat(reps, 1)
             amask2 = amask.repeat(reps, 1, 1)
             keep = torch.zeros(n * reps, dtype=torch.bool, device=device)
@@ -387,7 +400,7 @@ class ActionExpert(nn.Module):
 
             return ddim_sample_loop(eps_naive, noise, steps) * amask
 
-        linears, final_linear = self._inference_linears()
+        linears, final_linear = self._inference_linears(linear_precision)
         z_emb = self.z_embedder.linear(z_raw)  # [M, 1, H], M = reps·N
         s_emb = self.embed_state(state, state_mask).repeat(reps, 1, 1)
         c_all = z_emb[None, :, 0] + self.t_embedder(t_all)[:, None]  # [S, M, H]
@@ -410,18 +423,21 @@ class ActionExpert(nn.Module):
 
         return ddim_sample_loop(eps_fast, noise, steps) * amask
 
-    def _inference_linears(self) -> tuple[list[BlockLinears], InferenceLinear]:
+    def _inference_linears(
+        self, precision: LinearPrecision = "float32"
+    ) -> tuple[list[BlockLinears], InferenceLinear]:
         """The :class:`InferenceLinear` copies of the per-step linears (blocks and output layer), made on
         the first call and again whenever a parameter was replaced or changed in place (its storage or
         version counter differs: loading, an optimiser step, ``.to()``), so sampling never uses stale
         weights. With oneDNN the copies double the memory of those weights while the expert lives; kept
-        outside the module (a weak-keyed table), copying, pickling and state dicts never see them."""
-        key = tuple((p.data_ptr(), p._version, p.dtype, p.device) for p in self.parameters())
+        outside the module (a weak-keyed table), copying, pickling and state dicts never see them. One
+        ``precision`` is kept at a time: asking for another rebuilds them."""
+        key = (precision, *((p.data_ptr(), p._version, p.dtype, p.device) for p in self.parameters()))
         cached = _INFERENCE_LINEARS.get(self)
         if cached is None or cached[0] != key:
             rows = 2 * self.config.num_tokens  # one observation, both CFG branches
-            linears = [BlockLinears.of(block, rows) for block in self.blocks]
-            cached = (key, linears, InferenceLinear(self.final_layer.linear, rows))
+            linears = [BlockLinears.of(block, rows, precision) for block in self.blocks]
+            cached = (key, linears, InferenceLinear(self.final_layer.linear, rows, precision))
             _INFERENCE_LINEARS[self] = cached
         return cached[1], cached[2]
 

@@ -10,9 +10,10 @@ from __future__ import annotations
 import contextlib
 import math
 import threading
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -32,6 +33,13 @@ def modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
     return x * (1 + scale.unsqueeze(1)) + shift.unsqueeze(1)
 
 
+LinearPrecision = Literal["float32", "bfloat16", "int8"]
+"""Weights of the sampler's per-step linears: ``float32`` (the model's own, the default), ``bfloat16``
+(weights and inputs rounded to bfloat16, float32 accumulation and output) or ``int8`` (dynamic
+quantisation: weights per output channel, activations per call, float32 output)."""
+LINEAR_PRECISIONS: tuple[str, ...] = ("float32", "bfloat16", "int8")
+
+
 class InferenceLinear:
     """An ``nn.Linear`` laid out for inference: oneDNN's blocked weight layout on CPU float32.
 
@@ -40,25 +48,57 @@ class InferenceLinear:
     reordered once (``torch.ops.mkldnn._reorder_linear_weight``) feeds oneDNN's matmul, which threads
     small row counts and fuses the tanh-GELU of the MLP. Elsewhere (CUDA, float64, builds without
     oneDNN) it is plain ``F.linear``. The reordered copy is a snapshot: rebuild it when the weights change.
+
+    ``precision`` other than ``float32`` trades accuracy for fewer weight bytes per step (an option,
+    never the default; see `LinearPrecision`): ``bfloat16`` halves them (fast only where the CPU has
+    bfloat16 instructions, or on a GPU), ``int8`` quarters them with PyTorch's dynamic quantised linear
+    (CPU only: x86 / fbgemm kernels).
     """
 
-    def __init__(self, linear: nn.Linear, rows_hint: int) -> None:
+    def __init__(self, linear: nn.Linear, rows_hint: int, precision: LinearPrecision = "float32") -> None:
         """``rows_hint``: typical number of input rows (oneDNN picks the blocking from it)."""
+        if precision not in LINEAR_PRECISIONS:
+            raise ValueError(f"unknown linear precision {precision!r}; one of {', '.join(LINEAR_PRECISIONS)}")
+        self.precision = precision
         self.weight = linear.weight.detach()
         self.bias = None if linear.bias is None else linear.bias.detach()
-        self.packed = (
-            torch.ops.mkldnn._reorder_linear_weight(self.weight, rows_hint)
-            if onednn_linear_available(self.weight)
-            else None
-        )
+        self.packed = None
+        self.quantized = None
+        if precision == "bfloat16":
+            self.weight = self.weight.to(torch.bfloat16)
+        elif precision == "int8":
+            self.quantized = _quantized_linear(self.weight, self.bias)
+        elif onednn_linear_available(self.weight):
+            self.packed = torch.ops.mkldnn._reorder_linear_weight(self.weight, rows_hint)
 
     def __call__(self, x: Tensor, gelu_tanh: bool = False) -> Tensor:
         """``[..., in]`` → ``[..., out]``, followed by GELU(tanh) when ``gelu_tanh``."""
         if self.packed is not None:
             attr, algorithm = ("gelu", "tanh") if gelu_tanh else ("none", "")
             return torch.ops.mkldnn._linear_pointwise(x, self.packed, self.bias, attr, [], algorithm)
-        out = F.linear(x, self.weight, self.bias)
+        if self.quantized is not None:
+            out = torch.ops.quantized.linear_dynamic(x.contiguous(), self.quantized, True)
+        elif self.precision == "bfloat16":
+            out = F.linear(x.to(torch.bfloat16), self.weight).to(x.dtype)
+            if self.bias is not None:
+                out += self.bias
+        else:
+            out = F.linear(x, self.weight, self.bias)
         return F.gelu(out, approximate="tanh") if gelu_tanh else out
+
+
+def _quantized_linear(weight: Tensor, bias: Tensor | None) -> Any:
+    """PyTorch's packed dynamic-quantised linear of a float32 ``weight`` ``[out, in]``: symmetric int8
+    per output channel (scale = max |w| / 127 of the row). ``ValueError`` off the CPU."""
+    if weight.device.type != "cpu":
+        raise ValueError(f"int8 linears run on the CPU only, not on {weight.device}")
+    weight = weight.float()
+    scales = (weight.abs().amax(dim=1) / 127).clamp_min(torch.finfo(torch.float32).tiny).double()
+    zeros = torch.zeros(weight.shape[0], dtype=torch.long)
+    with warnings.catch_warnings():  # the quantised-tensor API is deprecated, and still PyTorch's int8 path
+        warnings.simplefilter("ignore")
+        qweight = torch.quantize_per_channel(weight, scales, zeros, 0, torch.qint8)
+        return torch.ops.quantized.linear_prepack(qweight, None if bias is None else bias.float())
 
 
 class _SingleThread:
@@ -249,10 +289,10 @@ class BlockLinears:
     fc2: InferenceLinear
 
     @classmethod
-    def of(cls, block: DiTBlock, rows_hint: int) -> BlockLinears:
+    def of(cls, block: DiTBlock, rows_hint: int, precision: LinearPrecision = "float32") -> BlockLinears:
         """Copies of ``block``'s attention and MLP linears."""
         linears = (block.attn.qkv, block.attn.proj, block.mlp.fc1, block.mlp.fc2)
-        return cls(*(InferenceLinear(linear, rows_hint) for linear in linears))
+        return cls(*(InferenceLinear(linear, rows_hint, precision) for linear in linears))
 
 
 class FinalLayer(nn.Module):

@@ -342,3 +342,24 @@ def test_inference_linears_follow_weight_changes() -> None:
     assert not torch.allclose(changed, before)
     model.load_state_dict(_expert(seed=0).state_dict())
     torch.testing.assert_close(model.sample(cog, state, smask, amask, noise=noise), before, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("precision", ["bfloat16", "int8"])
+def test_lower_precision_sampling_is_an_option(precision: str) -> None:
+    """``linear_precision`` changes only the per-step linears: the samples differ from float32 by that
+    rounding (measured by the benchmark, here only bounded loosely: far below the samples' size),
+    masked entries stay zero, and float32 afterwards is the default path's result again."""
+    model = ActionExpert.from_official_state_dict(_official_sd(_expert())).eval()
+    _, amask, _, cog, state, smask = _inputs(2)
+    noise = torch.randn(2, 16, 192, generator=torch.Generator().manual_seed(11))
+    default = model.sample(cog, state, smask, amask, noise=noise)
+    low = model.sample(cog, state, smask, amask, noise=noise, linear_precision=precision)
+    err = (low - default).abs().max().item()
+    assert low.dtype == torch.float32 and 0 < err < 0.1 * default.abs().max().item()
+    assert bool((low[~amask] == 0).all())
+    again = model.sample(cog, state, smask, amask, noise=noise, linear_precision="float32")
+    torch.testing.assert_close(again, default, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="needs cache_condition=True"):
+        model.sample(cog, state, smask, amask, noise=noise, cache_condition=False, linear_precision=precision)
+    with pytest.raises(ValueError, match="unknown linear_precision"):
+        model.sample(cog, state, smask, amask, noise=noise, linear_precision="fp8")
