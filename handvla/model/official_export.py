@@ -159,6 +159,8 @@ def official_state_dict(model_dir: str | Path) -> OrderedDict[str, Tensor]:
     except (SafetensorError, OSError) as exc:
         raise CheckpointError(f"{weights}: cannot be read ({exc})") from None
     state = checked_weights(skeleton, state, weights)
+    if state[TIED_KEY] is not state[EMBED_KEY] and not torch.equal(state[TIED_KEY], state[EMBED_KEY]):
+        raise CheckpointError(f"{weights}: {TIED_KEY} differs from {EMBED_KEY}; the official lm_head is tied")
     state[TIED_KEY] = state[EMBED_KEY]  # one tensor under both names, as the tied module has
     ordered = {k: state[k].contiguous() for k in order}
     renamed = paligemma_v5_to_447(ordered, prefix="backbone.")

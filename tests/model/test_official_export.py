@@ -158,6 +158,11 @@ def test_export_refuses_bad_model_directories(tiny_dir, tmp_path):
     with pytest.raises(CheckpointError, match=r"missing \(1\)[\s\S]*blocks.1.mlp.fc2.bias[\s\S]*unexpected"):
         export_official(broken, tmp_path / "out")
     assert not (tmp_path / "out").exists()  # nothing half-written
+    weights = load_file(tiny_dir / "model.safetensors")
+    weights["backbone.lm_head.weight"] = weights["backbone.model.language_model.embed_tokens.weight"] + 1
+    save_file(weights, str(broken / "model.safetensors"))
+    with pytest.raises(CheckpointError, match=r"lm_head\.weight differs"):
+        export_official(broken, tmp_path / "out")
     (broken / "model.safetensors").write_bytes(b"\x08\0\0\0\0\0\0\0not json")
     with pytest.raises(CheckpointError, match="cannot be read"):
         export_official(broken, tmp_path / "out")
