@@ -156,7 +156,7 @@ def sample_centre(
     valid = centre + focal * np.tan(np.array([-0.5, 0.5]) * (fov_src - fov_tgt))
     half = np.tan(fov_tgt / 2.0) * focal
     lo, hi = _resolve_range(box[1] - half, box[0] + half, float(valid[0]), float(valid[1]))
-    return float(rng.uniform(lo, hi))
+    return float(lo + (hi - lo) * rng.uniform())  # Generator.uniform refuses hi < lo (a reversed range)
 
 
 def sample_virtual_camera(

@@ -180,6 +180,12 @@ def test_centre_is_uniform_in_image_coordinates_and_clamped_to_the_nearest_bound
     assert far[1] - half > valid[1]
     assert sample_centre(fov_src, fov_tgt, focal, 0.5, far, rng) == valid[1]
     assert sample_centre(fov_src, fov_tgt, focal, 0.5, 1.0 - far[::-1], rng) == valid[0]
+    # a box wider than the view: the needed range is reversed and sampled between its ends
+    wide = np.array([0.5 - 1.5 * half, 0.5 + 1.5 * half])
+    lo, hi = wide[1] - half, wide[0] + half
+    assert hi < lo and valid[0] < hi and lo < valid[1]
+    draws = [sample_centre(fov_src, fov_tgt, focal, 0.5, wide, rng) for _ in range(200)]
+    assert min(draws) >= hi and max(draws) <= lo and max(draws) - min(draws) > 0.5 * (lo - hi)
 
 
 BROKEN_CAMERA = AugmentConfig(camera=VirtualCameraConfig(aspect_range=(1.0, np.inf)), state_mask_prob=0.0)
