@@ -4,6 +4,7 @@ known episode (the official example and a generated one) are read back to the or
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import joblib
 import numpy as np
@@ -272,3 +273,39 @@ def test_droidcalib_output(tmp_path):
     (tmp_path / "bad.txt").write_text("no numbers here")
     with pytest.raises(UpstreamFormatError, match=r"bad\.txt: no 'fx = \.\.\."):
         read_droidcalib(tmp_path / "bad.txt")
+
+
+def test_megasam_units_made_metric_by_the_hand_depth_scale(tmp_path):
+    """Non-metric MegaSaM poses (0.37 units per metre) on frames of a textured plane: the KLT points
+    triangulated with them and metric hand joints on the plane give the scale back, and the scaled
+    translations are the metric ones (the pipeline's scale step for ``megasam:FILE``)."""
+    import cv2
+
+    from handvla.perception.estimators import MegasamClipPoses
+    from handvla.perception.protocols import ClipContext
+    from handvla.perception.scale import HandDepthScale, scale_poses
+
+    rng = np.random.default_rng(0)
+    H, W, f, depth, T, units = 240, 320, 300.0, 0.5, 20, 0.37
+    texture = cv2.GaussianBlur(rng.integers(0, 255, (H + 40, W + 200)).astype(np.float32), (0, 0), 2.0)
+    texture = cv2.normalize(texture, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    xs = np.linspace(0.0, 0.1, T)  # the camera slides 10 cm along x, facing the plane z = depth
+    frames = []
+    for x in xs:
+        shift = np.float32([[1, 0, -(20 + f * x / depth)], [0, 1, -20]])
+        frames.append(np.repeat(cv2.warpAffine(texture, shift, (W, H))[..., None], 3, axis=2))
+    metric = np.tile(np.eye(4), (T, 1, 1))
+    metric[:, 0, 3] = -xs
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    path = write_megasam(tmp_path / "plane_droid.npz", metric, K, (H, W), scale=units)
+    poses_est = MegasamClipPoses(path, metric=False)
+    poses = poses_est(frames, [None] * T, K, ClipContext(Path("v.mp4"), 0, 30.0, (H, W), T))
+    assert not poses.metric and len(poses.points_world) > 100
+    joints = np.zeros((T, 21, 3))
+    joints[:, :, :2] = (
+        rng.uniform([-0.1, -0.08], [0.15, 0.08], (21, 2))[None] - np.stack([xs, 0 * xs], 1)[:, None]
+    )
+    joints[:, :, 2] = depth  # fingers on the plane
+    scale = HandDepthScale()(poses, {"right": joints}, {"right": np.ones(T, bool)}, K, image_width=W)
+    assert scale == pytest.approx(1 / units, rel=1e-3)
+    assert np.abs(scale_poses(poses, scale).extrinsics[:, :3, 3] - metric[:, :3, 3]).max() <= MM
