@@ -95,6 +95,7 @@ def process(
             intrinsics=chosen["intrinsics"],
             hands=chosen["hands"],
             poses=chosen["poses"],
+            motion=chosen["motion"],
             mano=chosen["mano"],
             fov_deg=fov_deg,
             clip_seconds=clip_seconds,

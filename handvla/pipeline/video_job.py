@@ -45,6 +45,7 @@ class ProcessSettings:
     fov_deg: float | None = None  # horizontal FoV when no intrinsics are given
     hands: str | None = None  # hand estimator spec (`handvla.perception.estimators`; None: mediapipe)
     poses: str | None = None  # camera pose estimator spec (None: colmap)
+    motion: str | None = None  # camera motion estimator spec (None: flow)
     mano: str | None = None  # MANO file / directory for MANO importers (else $HANDVLA_MANO)
     clip_seconds: float = 20.0  # motion labeling clip length (`handvla.labeling.motion_clips`)
     overlap_seconds: float = 2.0  # frames shared by consecutive motion clips
@@ -91,6 +92,12 @@ def done_record(dataset: DatasetDir, video_name: str) -> dict[str, Any]:
     return record
 
 
+def _estimator_specs(settings: ProcessSettings) -> dict[str, str]:
+    """The estimator specs given (`handvla.labeling.MotionOptions` names), without the defaults."""
+    specs = {"hands": settings.hands, "poses": settings.poses, "motion": settings.motion}
+    return {k: v for k, v in specs.items() if v is not None}
+
+
 def _motion_key(settings: ProcessSettings) -> dict[str, Any]:
     """The settings the motion stage depends on (recorded next to its cached result)."""
     key = {
@@ -100,7 +107,9 @@ def _motion_key(settings: ProcessSettings) -> dict[str, Any]:
         "overlap_seconds": settings.overlap_seconds,
     }
     # estimator choices only when given, so that caches made before they existed stay valid
-    key.update({k: v for k, v in (("hands", settings.hands), ("poses", settings.poses)) if v is not None})
+    key.update(_estimator_specs(settings))
+    if settings.mano is not None:
+        key["mano"] = settings.mano
     return key
 
 
@@ -121,7 +130,7 @@ def _motion(
             stale.unlink(missing_ok=True)
     from handvla.labeling.motion import MotionOptions, label_motion
 
-    named = {k: v for k, v in (("hands", settings.hands), ("poses", settings.poses)) if v is not None}
+    named = _estimator_specs(settings)
     options = MotionOptions(
         intrinsics=settings.intrinsics,
         fov_deg=settings.fov_deg,
