@@ -26,6 +26,9 @@ own standard deviation:
 * **video**: between consecutive frames of a track, the change of the wrist-relative joints (over
   `JOINT_STEP_SD`) and of the wrist's log depth (over `DEPTH_STEP_SD`).
 
+With ``fit_root=False`` the wrist rotation, position and size are those of the starting pose and only
+the fingers are fitted (the video lift of `handvla.perception.hand3d`).
+
 Depth: a hand of known metric size covers a known number of pixels at each depth, so once ``s`` is
 fixed the wrist depth follows from the keypoints and ``K`` (the perspective changes across the hand
 inform ``s`` weakly; its prior decides the rest). A bone foreshortened in the image may point towards or
@@ -79,6 +82,7 @@ JOINT_LIMITS_DEG = {"mcp": (-30.0, 90.0, 25.0), "pip": (-10.0, 110.0, 0.0), "dip
 _FINGER_BASES = (1, 4, 7, 10)  # MANO index, middle, pinky, ring bases
 _THUMB = (13, 14, 15)
 _ROOT_DOF = 6  # wrist rotation (3), wrist x / y on the normalised image plane and log depth (3)
+LSMR_ITERATIONS = 20  # inner iterations per step of a track's sparse solve (steps are re-linearised anyway)
 
 
 def _rodrigues(rotvec: np.ndarray) -> np.ndarray:
@@ -196,6 +200,7 @@ def fit_hand(
     weights: np.ndarray | None = None,
     linked: np.ndarray | None = None,
     max_nfev: int = 50,
+    fit_root: bool = True,
 ) -> HandFit:
     """Fit the hand model (module docstring) to the keypoints of one track.
 
@@ -209,6 +214,8 @@ def fit_hand(
         linked: ``(T - 1,)`` bool, whether frames ``t`` and ``t + 1`` are neighbours in time, whose change
             is then penalised (video); all True when omitted.
         max_nfev: evaluation budget of the solver.
+        fit_root: False keeps the wrist rotation and position of the start (the IK of ``init_joints``)
+            and the skeleton's own size, and fits the fingers only.
 
     Returns:
         `HandFit`.
@@ -220,10 +227,26 @@ def fit_hand(
         raise ValueError(f"keypoints_2d must be (T, 21, 2) with T >= 1, got {uv.shape}")
     problem = _Problem(uv, np.asarray(K, dtype=np.float64), skeleton, side, np.asarray(init_joints, float),
                        weights, linked)  # fmt: skip
-    solver = {"tr_solver": "lsmr"} if T > 1 else {"tr_solver": "exact"}
-    fit = least_squares(problem.residuals, problem.x0, jac=problem.jacobian, method="trf", x_scale="jac",
+    solver = (
+        {"tr_solver": "lsmr", "tr_options": {"maxiter": LSMR_ITERATIONS}} if T > 1 else {"tr_solver": "exact"}
+    )
+    free = np.ones((T, FRAME_DOF), dtype=bool)
+    if not fit_root:
+        free[:, :_ROOT_DOF] = False
+        problem.x0[-1] = np.log(hand_length(skeleton) / MEAN_HAND_LENGTH)
+    free = np.concatenate([free.ravel(), [fit_root]])
+    full = problem.x0.copy()
+
+    def expand(x: np.ndarray) -> np.ndarray:
+        out = full.copy()
+        out[free] = x
+        return out
+
+    fit = least_squares(lambda x: problem.residuals(expand(x)), problem.x0[free],
+                        jac=lambda x: problem.jacobian(expand(x))[:, free], method="trf", x_scale="jac",
                         max_nfev=max_nfev, **solver)  # fmt: skip
-    p, log_s = fit.x[:-1].reshape(T, FRAME_DOF), float(fit.x[-1])
+    xs = expand(fit.x)
+    p, log_s = xs[:-1].reshape(T, FRAME_DOF), float(xs[-1])
     s = float(np.exp(log_s))
     root, pose, wrist = problem.pose(p)
     joints = problem.joints(root, pose, wrist, np.full(T, s))

@@ -158,7 +158,7 @@ def lift_clip(clip: ClipLabels, K: np.ndarray, opt: MotionOptions, lap: Lap) -> 
             continue
         kp, z, world, valid = _side_arrays(clip.detections, side)
         clip.joints_cam[side] = lift_track(
-            kp, z, world, valid, K, opt.hand_scale, opt.depth_sigma, opt.skeleton
+            kp, z, world, valid, K, opt.hand_scale, opt.depth_sigma, opt.skeleton, side=side
         )
         clip.detected[side] = valid
     lap("lift")

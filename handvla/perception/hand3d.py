@@ -39,10 +39,14 @@ fingers all point away from the camera; the rule is not general); a rigid PnP of
 every view: on the example photo 0002.jpg (hand seen from above, fingers curled) MediaPipe's depth
 steps are within ~1 cm of the annotation's, and the ray lift turns its wrist orientation error from
 5.8° into 23.5°. The single-image state (`handvla.perception.single_image`) therefore starts from the
-palm lift and fits the kinematic hand of `handvla.hands.keypoint_fit` to the keypoints. That fit is not
-used here: on the example clip MediaPipe's 2D palm is smaller than the annotation's projected palm, so a
-hand of adult size is placed much farther and flatter than annotated, and the wrist orientation follows
-(`benchmarks/motion_accuracy.py` with `lift_track` replaced by the fit shows it).
+palm lift and fits the whole kinematic hand of `handvla.hands.keypoint_fit` to the keypoints.
+
+**Fingers (video).** The whole fit is not used here: on the example clip MediaPipe's 2D palm is smaller
+than the annotation's projected palm, so a hand of adult size is placed farther and flatter than
+annotated, and the wrist orientation follows. `fit_fingers` keeps the wrist and palm of the ray lift and
+fits only the fingers (joint limits, hinges, no twist, the robust reprojection loss, consecutive frames
+coupled), with the wrist rotation and position held at the ray lift's; each fitted finger is moved onto
+the ray lift's finger base, so the palm (hence the wrist rotation the IK fits) is the ray lift's.
 
 **Rotations.** `solve_ik` (prior "mean", i.e. swing-only with the default skeleton) gives
 ``global_orient`` and ``hand_pose``; the episode joints are the skeleton's forward kinematics from them
@@ -58,9 +62,13 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from handvla.hands import MANO_PARENTS, MANO_TIP_PARENTS, OPENPOSE_PARENTS, HandSkeleton, solve_ik
+from handvla.hands.keypoint_fit import fit_hand
+from handvla.hands.sides import Side
 from handvla.hands.synthetic import synthetic_rest_skeleton
 
 DEFAULT_HAND_SCALE = 1.08
+FINGER_BASES = (1, 5, 9, 13, 17)  # OpenPose: thumb CMC and the four MCPs
+VIDEO_FIT_EVALUATIONS = 15  # solver evaluations of the finger fit per track (its cost per frame)
 PALM_BONES = ((0, 1), (0, 5), (0, 9), (0, 13), (0, 17), (5, 9), (9, 13), (13, 17))
 
 
@@ -176,10 +184,12 @@ def lift_track(
     hand_scale: float = DEFAULT_HAND_SCALE,
     sigma: float = 2.0,
     skeleton: HandSkeleton | None = None,
+    *,
+    side: Side,
 ) -> np.ndarray:
-    """Metric camera-space joints ``(T, 21, 3)`` of one hand (zeros where not ``valid``): the wrist of
-    the palm lift, the other joints by `ray_lift` with the bone lengths of ``skeleton`` (the default
-    skeleton when omitted)."""
+    """Metric camera-space joints ``(T, 21, 3)`` of one ``side``'s hand (zeros where not ``valid``): the
+    wrist of the palm lift, the palm by `ray_lift` with the bone lengths of ``skeleton`` (the default
+    skeleton when omitted), the fingers by `fit_fingers` (module docstring)."""
     valid = np.asarray(valid, dtype=bool)
     q = lift_rays(keypoints_2d, keypoints_z, K)
     depth = np.ones(len(q))
@@ -189,9 +199,32 @@ def lift_track(
     joints = np.zeros_like(q)
     if valid.any():
         wrist = q[valid, 0] * np.exp(log_z[valid])[:, None]
-        lengths = bone_lengths(skeleton or default_skeleton())
-        joints[valid] = ray_lift(wrist, keypoints_2d[valid], keypoints_z[valid], K, lengths)
+        skeleton = skeleton or default_skeleton()
+        lifted = ray_lift(wrist, keypoints_2d[valid], keypoints_z[valid], K, bone_lengths(skeleton))
+        frames = np.flatnonzero(valid)
+        joints[valid] = fit_fingers(lifted, keypoints_2d[valid], K, skeleton, side, np.diff(frames) == 1)
     return joints
+
+
+def fit_fingers(
+    joints: np.ndarray,
+    keypoints_2d: np.ndarray,
+    K: np.ndarray,
+    skeleton: HandSkeleton,
+    side: Side,
+    linked: np.ndarray | None = None,
+) -> np.ndarray:
+    """``joints`` ``(T, 21, 3)`` (metres, camera frame) with each finger's three outer joints replaced by
+    those of the kinematic fit of the fingers to ``keypoints_2d`` ``(T, 21, 2)`` (wrist and palm kept,
+    `handvla.hands.keypoint_fit.fit_hand` with ``fit_root=False``, consecutive frames coupled where
+    ``linked`` ``(T - 1,)``), each fitted chain moved onto the finger's base in ``joints``."""
+    fit = fit_hand(keypoints_2d, K, skeleton, side, joints, linked=linked, max_nfev=VIDEO_FIT_EVALUATIONS,
+                   fit_root=False)  # fmt: skip
+    out = np.array(joints, dtype=np.float64, copy=True)
+    for base in FINGER_BASES:
+        chain = [base + 1, base + 2, base + 3]
+        out[:, chain] = fit.joints[:, chain] - fit.joints[:, base : base + 1] + out[:, base : base + 1]
+    return out
 
 
 def fit_rotations(

@@ -13,6 +13,7 @@ from handvla.hands import OPENPOSE_PARENTS
 from handvla.perception.camera_motion import FlowCameraMotion
 from handvla.perception.colmap_poses import interpolate_poses, keyframe_indices
 from handvla.perception.hand3d import (
+    FINGER_BASES,
     bone_lengths,
     default_skeleton,
     fit_rotations,
@@ -135,15 +136,19 @@ def test_lift_keeps_rays_and_bone_lengths_and_ik_round_trips():
     joints, glob = _synthetic_hand()
     uv, z = _observe(joints)
     valid = np.ones(len(joints), bool)
-    lifted = lift_track(uv, z, joints - joints.mean(1, keepdims=True), valid, K, hand_scale=1.0, sigma=0)
+    world = joints - joints.mean(1, keepdims=True)
+    lifted = lift_track(uv, z, world, valid, K, hand_scale=1.0, sigma=0, side="right")
     np.testing.assert_allclose(lifted[:, 0], joints[:, 0], atol=1e-9)  # the palm lift's wrist
-    np.testing.assert_allclose(_observe(lifted)[0], uv, atol=1e-6)  # every joint on its pixel ray
+    palm = [0, *FINGER_BASES]
+    np.testing.assert_allclose(_observe(lifted)[0][:, palm], uv[:, palm], atol=1e-6)  # palm on its rays
+    miss = np.linalg.norm(_observe(lifted)[0] - uv, axis=-1)
+    assert np.median(miss) < 1.0  # the fitted fingers follow their keypoints (px)
     lengths = bone_lengths(default_skeleton())
     bones = np.linalg.norm(lifted[:, 1:] - lifted[:, list(OPENPOSE_PARENTS[1:])], axis=-1)
     rest = np.broadcast_to(lengths[1:], bones.shape)
     assert (bones > rest - 1e-9).all()  # longer only where a ray misses the sphere (closest point)
     assert np.isclose(bones, rest, rtol=0, atol=1e-9).mean() > 0.95
-    smooth = lift_track(uv, z, joints, valid, K, hand_scale=1.0, sigma=2.0)
+    smooth = lift_track(uv, z, joints, valid, K, hand_scale=1.0, sigma=2.0, side="right")
     assert np.abs(smooth[:, 0, 2] - joints[:, 0, 2]).max() < 0.01
     g, _pose, fk = fit_rotations(joints, valid, "right")
     np.testing.assert_allclose(fk, joints, atol=1e-6)
