@@ -189,6 +189,32 @@ def test_bad_datasets_and_mappings_are_refused_by_name(tmp_path):
     assert "Traceback" not in result.output
 
 
+def test_non_finite_values_are_refused_at_valid_frames_only(tmp_path):
+    import pyarrow as pa
+
+    tele = tele_dir(tmp_path / "tele", lengths=(22,))
+    root = write_lerobot_robot(tmp_path / "lr", tele)
+    data_file = root / "data" / "chunk-000" / "file-000.parquet"
+    table = pq.read_table(data_file)
+    state = np.array(table.column("observation.state").to_pylist())
+
+    def write(rows):
+        values = state.copy()
+        values[rows] = np.nan
+        column = pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1), pa.float32()), 18)
+        pq.write_table(table.set_column(0, "observation.state", column), data_file)
+
+    write([20])  # frame 20 is masked: its values are never used
+    data = LeRobotRobotData(root, write_mapping(tmp_path / "m.yaml", tele), XHAND)
+    assert np.isfinite(data.episode("episode_000000").tele.hands["right"].mount_in_cam).all()
+    write([3])
+    data = LeRobotRobotData(root, write_mapping(tmp_path / "m.yaml", tele), XHAND)
+    with pytest.raises(
+        LeRobotFormatError, match=r"file-000\.parquet: episode 0, frame 3: right translation is not finite"
+    ):
+        data.episode("episode_000000")
+
+
 def test_a_dataset_written_by_lerobot_itself(tmp_path):
     lerobot_python()
     tele = tele_dir(tmp_path / "tele")

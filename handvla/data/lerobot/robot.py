@@ -291,6 +291,16 @@ def _rotations(values: np.ndarray, hand: HandMapping) -> np.ndarray:
     )
 
 
+def _checked(values: np.ndarray, valid: np.ndarray, key: str, side: str, where: str) -> np.ndarray:
+    """``values`` with non-finite rows of invalid frames zeroed; non-finite at a valid frame is an error."""
+    bad = ~np.isfinite(values).all(axis=1)
+    if (bad & valid).any():
+        frame = int(np.flatnonzero(bad & valid)[0])
+        raise LeRobotFormatError(f"{where}, frame {frame}: {side} {key} is not finite")
+    values[bad] = 0.0
+    return values
+
+
 @dataclass
 class LeRobotEpisode:
     """One LeRobot episode as a `TeleEpisode` plus per-frame ``tasks`` and the ``video_frames`` ``(T,)``
@@ -342,6 +352,10 @@ class LeRobotRobotData:
             self._episodes[episode_id] = self._read(self.episode_ids.index(episode_id))
         return self._episodes[episode_id]
 
+    def _where(self, position: int) -> str:
+        ref = self.reader.episodes[position]
+        return f"{self.reader.info.data_file(*ref.data_file)}: episode {ref.index}"
+
     def _read(self, position: int) -> LeRobotEpisode:
         cols = self.reader.episode_columns(position, self.mapping.columns())
         T = len(cols["index"])
@@ -356,20 +370,32 @@ class LeRobotRobotData:
                     np.zeros(T, bool),
                 )
                 continue
-            t = (
-                hand.translation.take(cols[hand.translation.column]).astype(np.float64)
-                * hand.translation_scale
-            )
-            R = _rotations(hand.rotation.take(cols[hand.rotation.column]).astype(np.float64), hand)
-            state = hand.joint_state.take(cols[hand.joint_state.column]).astype(np.float64) * hand.joint_scale
-            action = (
-                hand.joint_action.take(cols[hand.joint_action.column]).astype(np.float64) * hand.joint_scale
-            )
             valid = (
                 hand.valid.take(cols[hand.valid.column])[:, 0].astype(bool)
                 if hand.valid is not None
                 else np.ones(T, bool)
             )
+            fields = {}
+            for key in ("translation", "rotation", "joint_state", "joint_action"):
+                spec: ColumnSpec = getattr(hand, key)
+                fields[key] = _checked(
+                    spec.take(cols[spec.column]).astype(np.float64), valid, key, side, self._where(position)
+                )
+            rot = fields["rotation"]
+            if hand.rotation_format.startswith("quat"):
+                unusable = np.linalg.norm(rot, axis=1) == 0.0
+                if (unusable & valid).any():
+                    frame = int(np.flatnonzero(unusable & valid)[0])
+                    raise LeRobotFormatError(
+                        f"{self._where(position)}, frame {frame}: {side} rotation is a zero quaternion"
+                    )
+                rot[unusable] = (
+                    [0.0, 0.0, 0.0, 1.0] if hand.rotation_format == "quat_xyzw" else [1.0, 0.0, 0.0, 0.0]
+                )
+            t = fields["translation"] * hand.translation_scale
+            R = _rotations(rot, hand)
+            state = fields["joint_state"] * hand.joint_scale
+            action = fields["joint_action"] * hand.joint_scale
             mount = invert_se3(hand.camera_to_base) @ make_se3(R, t)
             hands[side] = RobotHandTrack(mount, state, action, valid)
         ref = self.reader.episodes[position]
