@@ -4,6 +4,14 @@ The driver is a class named ``MODULE:CLASS`` (importable, e.g. ``handvla.inferen
 built with the keyword arguments given as repeated ``--driver-arg KEY=VALUE``; a value is read as JSON
 when it parses (``3``, ``0.5``, ``true``, ``"text"``, ``[1, 2]``), else as the plain string, so
 ``--driver-arg log=run.npz --driver-arg gain=0.5`` passes ``log="run.npz", gain=0.5``.
+
+With ``--retarget CONFIG`` (``--urdf-dir``, ``--retarget-method``: as ``handvla retarget``'s ``--hand``,
+``--urdf-dir`` and ``--method``) a human-action policy drives a robot hand: the driver is wrapped in
+`handvla.retarget.driver.RetargetingDriver`, the executor asks the policy for human hand actions, and
+the config's side of each command (the robot's side) reaches the driver as that robot's joint
+positions. The driver must accept joint commands: it names the joints it takes in ``joint_names``
+(the robot's, in any order; `handvla.retarget.sim_driver.SimulatedJointHand` is a simulated one) and
+gives the observations a human-action policy reads.
 """
 
 from __future__ import annotations
@@ -75,6 +83,40 @@ def load_driver(spec: str, kwargs: dict[str, Any]) -> Any:
     return driver
 
 
+def check_retarget_options(config: str | None, urdf_dir: Path | None, method: str | None) -> Path | None:
+    """The ``--retarget`` config's path (None without it); `ValueError` for a bad option."""
+    from handvla.retarget.robot import METHODS, resolve_config
+
+    if config is None:
+        given = [flag for flag, value in (("--urdf-dir", urdf_dir), ("--retarget-method", method)) if value]
+        if given:
+            raise ValueError(f"{' and '.join(given)} only apply with --retarget CONFIG")
+        return None
+    if method is not None and method.lower() not in METHODS:
+        raise ValueError(f"--retarget-method must be one of {', '.join(METHODS)}, got {method!r}")
+    if urdf_dir is not None and not urdf_dir.expanduser().is_dir():
+        raise ValueError(f"--urdf-dir {urdf_dir}: no such directory")
+    return resolve_config(config, "--retarget")
+
+
+def retargeting_driver(robot: Any, spec: str, config: Path, urdf_dir: Path | None, method: str | None) -> Any:
+    """``robot`` (the driver built from ``--driver spec``) behind a `RetargetingDriver` for ``config``'s
+    robot hand, driven by the human hand of the robot's side; `ValueError` naming what does not fit."""
+    from handvla.retarget.driver import RetargetingDriver
+    from handvla.retarget.robot import Retargeter
+
+    if getattr(robot, "joint_names", None) is None:
+        raise ValueError(
+            f"--driver {spec}: not a joint-command driver; --retarget needs one that names the robot "
+            "joints it accepts (joint_names), e.g. handvla.retarget.sim_driver:SimulatedJointHand"
+        )
+    retargeter = Retargeter(config, urdf_dir, method and method.lower())
+    try:
+        return RetargetingDriver(robot, {retargeter.robot_side: retargeter})
+    except ValueError as err:
+        raise ValueError(f"--driver {spec}: {err}") from None
+
+
 def execute(
     server: Annotated[str, typer.Option(help="The policy server, ws://HOST:PORT (handvla serve).")],
     driver: Annotated[
@@ -116,12 +158,39 @@ def execute(
     timeout: Annotated[
         float, typer.Option(help="Seconds to wait for the server (connect, each reply).")
     ] = 60.0,
+    retarget: Annotated[
+        str | None,
+        typer.Option(
+            help="Drive a robot hand from a human-action policy: a dex-retargeting config file, or the name "
+            "of one in dex_retargeting/configs/teleop/ (as handvla retarget --hand). The driver must take "
+            "that robot's joints (joint_names), e.g. handvla.retarget.sim_driver:SimulatedJointHand."
+        ),
+    ] = None,
+    urdf_dir: Annotated[
+        Path | None,
+        typer.Option(
+            help="With --retarget: where the config's relative urdf_path resolves "
+            "(default $HANDVLA_URDF_DIR)."
+        ),
+    ] = None,
+    retarget_method: Annotated[
+        str | None,
+        typer.Option(
+            help="With --retarget: dexpilot, vector, angle (the paper's angle matching) or position; "
+            "default: the config's."
+        ),
+    ] = None,
 ) -> None:
     """Run the chunk executor against a policy server through a robot driver.
 
     The driver is built as CLASS(**kwargs) from the repeated --driver-arg KEY=VALUE (VALUE read as
     JSON when it parses, else as text), e.g. --driver handvla.inference.sim_driver:SimulatedHand
     --driver-arg embodiment=xhand --driver-arg log=run.npz.
+
+    With --retarget CONFIG the policy is asked for human hand actions and the driver receives the
+    robot hand's joint positions, retargeted from the human hand of the robot's side, e.g.
+    --driver handvla.retarget.sim_driver:SimulatedJointHand --driver-arg urdf=DIR/hand.urdf
+    --retarget hand.yml --urdf-dir DIR.
     """
     from websockets.exceptions import ConnectionClosed
 
@@ -139,8 +208,11 @@ def execute(
             raise ValueError(f"--decay must be >= 0, got {decay}")
         host, port = parse_server(server)
         secret = secret_option(token, token_file, "token") or os.environ.get(TOKEN_ENV) or None
+        config = check_retarget_options(retarget, urdf_dir, retarget_method)
         robot = load_driver(driver, parse_driver_args(driver_arg or []))
         try:
+            if config is not None:
+                robot = retargeting_driver(robot, driver, config, urdf_dir, retarget_method)
             try:
                 client = PolicyClient(host, port, api_key=secret, timeout=timeout)
             except (OSError, TimeoutError) as exc:
@@ -171,4 +243,5 @@ def execute(
             close = getattr(robot, "close", None)
             if callable(close):
                 close()
-    typer.echo(f"ran {executor.step} steps, {executor.queries} policy requests ({driver})")
+    through = "" if config is None else f", retargeted to {config.name}"
+    typer.echo(f"ran {executor.step} steps, {executor.queries} policy requests ({driver}{through})")

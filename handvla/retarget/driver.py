@@ -9,6 +9,12 @@ skeleton (the calibrated default of `handvla.viz.trajectories.default_skeleton`,
 the robot's joint positions in their place (the wrist target unchanged). Hands without a retargeter
 are dropped. The same adapter serves live keypoints (`send_keypoints`): a hand estimator's or a glove's
 21 keypoints per hand, the teleoperation mapping of the paper's data collection.
+
+A robot driver that names its joints (``joint_names``, e.g.
+`handvla.retarget.sim_driver.SimulatedJointHand`) gets them in its own order: its names must be those
+of every retargeted side's robot. Observations pass through unchanged (the robot driver gives what a
+human-action policy reads), as do the driver's ``T_base_cam`` and ``close()``; the adapter's
+``embodiment`` is `HUMAN_FINGERS`, so ``handvla execute --retarget`` runs the executor with it.
 """
 
 from __future__ import annotations
@@ -17,21 +23,17 @@ from typing import Any
 
 import numpy as np
 
-from handvla.actions.embodiments import WRIST_DIMS, Embodiment, JointMapping
+from handvla.actions.embodiments import WRIST_DIMS
 from handvla.actions.layout import HAND_DIM, NUM_FINGER_JOINTS
 from handvla.geometry import euler_xyz_to_matrix
 from handvla.hands import HandSkeleton
-from handvla.inference.execution import HandCommand, RobotCommand, RobotDriver
+from handvla.inference.execution import HUMAN_HAND, HandCommand, RobotCommand, RobotDriver
 from handvla.retarget.human import to_hand_frame
 from handvla.retarget.robot import Retargeter
 
 FINGER_DIMS = HAND_DIM - WRIST_DIMS  # 45
 
-HUMAN_FINGERS = Embodiment(
-    name="human-fingers",
-    hand_dim=HAND_DIM,
-    joints=tuple(JointMapping(d, d, 1.0) for d in range(WRIST_DIMS, HAND_DIM)),
-)
+HUMAN_FINGERS = HUMAN_HAND
 """The identity embodiment: hand commands carry the 45 human finger angles (for `RetargetingDriver`)."""
 
 
@@ -55,6 +57,31 @@ class RetargetingDriver:
 
             skeleton = default_skeleton()
         self.driver, self.retargeters, self.skeleton = driver, dict(retargeters), skeleton
+        self.embodiment = HUMAN_FINGERS
+        self._order: dict[str, np.ndarray] = {}
+        names = getattr(driver, "joint_names", None)
+        if names is not None:
+            names = tuple(names)
+            for side, retargeter in self.retargeters.items():
+                missing = sorted(set(retargeter.joint_names) - set(names))
+                extra = sorted(set(names) - set(retargeter.joint_names))
+                if missing or extra or len(names) != len(retargeter.joint_names):
+                    raise ValueError(
+                        f"the robot driver's joints are not those of {retargeter.config_path.name}: "
+                        f"missing {missing}, not retargeted {extra}"
+                    )
+                self._order[side] = np.array([retargeter.joint_names.index(n) for n in names])
+
+    @property
+    def T_base_cam(self) -> np.ndarray | None:
+        """The robot driver's camera-to-base transform ``(4, 4)`` (None: identity)."""
+        return getattr(self.driver, "T_base_cam", None)
+
+    def close(self) -> None:
+        """Close the robot driver (when it has a ``close``)."""
+        close = getattr(self.driver, "close", None)
+        if callable(close):
+            close()
 
     def observe(self) -> dict[str, Any]:
         return self.driver.observe()
@@ -71,9 +98,11 @@ class RetargetingDriver:
         return self.skeleton.forward(np.eye(3)[None], pose, np.zeros((1, 3)), side=side)[0]
 
     def robot_joints(self, keypoints: np.ndarray, side: str) -> np.ndarray:
-        """The ``side`` robot hand's joint positions for 21 human ``keypoints`` (any frame, metres)."""
+        """The ``side`` robot hand's joint positions for 21 human ``keypoints`` (any frame, metres), in
+        the robot driver's ``joint_names`` order when it has one."""
         retargeter = self.retargeters[side]
-        return retargeter.step(to_hand_frame(keypoints, side, retargeter.robot_side))
+        joints = retargeter.step(to_hand_frame(keypoints, side, retargeter.robot_side))
+        return joints[self._order[side]] if side in self._order else joints
 
     def send(self, command: RobotCommand) -> None:
         hands = {}

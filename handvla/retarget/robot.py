@@ -68,8 +68,9 @@ def shipped_configs() -> list[str]:
     return sorted(p.name for p in root.glob("*.yml"))
 
 
-def resolve_config(hand: str | Path) -> Path:
-    """``hand`` as a config path, or the file name (``.yml`` optional) of a shipped teleop config."""
+def resolve_config(hand: str | Path, flag: str = "--hand") -> Path:
+    """``hand`` as a config path, or the file name (``.yml`` optional) of a shipped teleop config
+    (``flag``: the option that named it, for the error)."""
     path = Path(hand).expanduser()
     if path.is_file():
         return path
@@ -78,7 +79,7 @@ def resolve_config(hand: str | Path) -> Path:
     if "/" not in str(hand) and shipped.is_file():
         return shipped
     raise ValueError(
-        f"--hand {hand}: no such config file, nor a shipped one ({', '.join(shipped_configs())})"
+        f"{flag} {hand}: no such config file, nor a shipped one ({', '.join(shipped_configs())})"
     )
 
 
