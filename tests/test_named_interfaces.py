@@ -131,10 +131,17 @@ def test_execute_flags_and_sim_driver():
     assert result.exit_code == 0, result.output
     for flag in ("--server", "--token", "--driver", "--steps", "--execute", "--ensemble"):
         assert flag in result.output, flag
+    for flag in ("--retarget", "--urdf-dir", "--retarget-method"):  # issue 19 item 4: the executor hook
+        assert flag in result.output, flag
     from handvla.inference.execution import RobotDriver
     from handvla.inference.sim_driver import SimulatedHand
+    from handvla.retarget.driver import RetargetingDriver
+    from handvla.retarget.sim_driver import SimulatedJointHand
 
     assert isinstance(SimulatedHand(), RobotDriver)
+    assert all(
+        callable(getattr(c, m)) for c in (RetargetingDriver, SimulatedJointHand) for m in ("observe", "send")
+    )
     result = CliRunner().invoke(app, ["model", "export-official", "--help"], env={"COLUMNS": "300"})
     assert result.exit_code == 0 and "MODEL_DIR" in result.output and "OUT" in result.output
 
