@@ -140,13 +140,16 @@ def copy_bandwidth_gbs(device: torch.device, mib: int = 512, runs: int = 5) -> f
 
 def weight_bytes_per_call(model: ActionExpert, steps: int) -> tuple[int, int]:
     """Bytes of weights one sample call reads: (ours, the official loop). Ours reads the token-wise
-    weights (attention, MLP, action embedder, output linear) at every step and the rest (adaLN, condition,
+    weights (attention, MLP, action embedder, output linear) at every step, the blocks' attention and
+    MLP once more for the condition and state tokens of all steps, and the rest (adaLN, condition,
     state and timestep embedders) once; the official loop reads every parameter at every step."""
     total = sum(p.numel() for p in model.parameters())
-    per_step_modules = [m for b in model.blocks for m in (b.attn, b.mlp)]
-    per_step_modules += [model.x_embedder, model.final_layer.linear]
-    per_step = sum(p.numel() for m in per_step_modules for p in m.parameters())
-    return (per_step * steps + total - per_step) * FLOAT_BYTES, total * steps * FLOAT_BYTES
+    block_modules = [m for b in model.blocks for m in (b.attn, b.mlp)]
+    blocks = sum(p.numel() for m in block_modules for p in m.parameters())
+    per_step = blocks + sum(
+        p.numel() for m in (model.x_embedder, model.final_layer.linear) for p in m.parameters()
+    )
+    return (per_step * steps + blocks + total - per_step) * FLOAT_BYTES, total * steps * FLOAT_BYTES
 
 
 def profile_split(fn: Callable[[], object]) -> tuple[float, float, float]:

@@ -7,13 +7,15 @@ weights load strictly (:meth:`ActionExpert.from_official_state_dict`).
 
 Sampling (:meth:`ActionExpert.sample`) is DDIM with classifier-free guidance. Everything that does not
 depend on the noisy actions — the cognition/null-condition and state embeddings, the timestep
-embeddings and all adaLN modulations of all steps (with ``1 + scale`` folded in) — is computed once
-per call in batched matmuls; each step only embeds the actions and runs the attention/MLP stacks, both
-CFG branches in one batch. On a CPU float32 build the per-step linears run on oneDNN copies of the
-weights laid out once (:class:`~handvla.model.dit_layers.InferenceLinear`, fc1 fused with its GELU), and
-the norms, attention and residual updates between them run on one thread (they are too small to gain
-from a parallel region); attention is SDPA with ``is_causal``. ``benchmarks/action_expert.py`` times it
-against the official sampler.
+embeddings, all adaLN modulations of all steps (with ``1 + scale`` folded in), and, since the causal
+mask keeps the condition and state tokens from seeing the actions, those two tokens' path through every
+block at every step — is computed once per call in batched matmuls; each step only embeds the actions
+and runs the 16 action tokens through the attention/MLP stacks (attending to the kept q, k, v of the
+two first tokens), both CFG branches in one batch. On a CPU float32 build the per-step linears run
+on oneDNN copies of the weights laid out once (:class:`~handvla.model.dit_layers.InferenceLinear`, fc1
+fused with its GELU), and the norms, attention and residual updates between them run on one thread
+(they are too small to gain from a parallel region); attention is SDPA with ``is_causal``.
+``benchmarks/action_expert.py`` times it against the official sampler.
 """
 
 from __future__ import annotations
@@ -408,20 +410,36 @@ class ActionExpert(nn.Module):
         final_mods = _one_plus_scale(self.final_layer.modulation(c_all), 2, (1,))  # [S, M, 2, H]
         positions = self.positional_embedding
         prefix = torch.cat([z_emb, s_emb], dim=1) + positions[:2]  # condition and state tokens [M, 2, H]
+        prefix_qkv = self._prefix_qkv(prefix, block_mods, linears)  # per block [S, M, 2, 3H]
         action_pos = positions[2:]
 
         def eps_fast(i: int, x: Tensor) -> Tensor:
             with single_thread(device):  # 16·N rows: see single_thread
-                tokens = torch.empty(reps * n, *positions.shape, dtype=dtype, device=device)
-                tokens[:, :2] = prefix
-                torch.add(self.x_embedder(x, amask), action_pos, out=tokens[:n, 2:])
+                tokens = torch.empty(reps * n, *action_pos.shape, dtype=dtype, device=device)
+                torch.add(self.x_embedder(x, amask), action_pos, out=tokens[:n])
                 if guided:
-                    tokens[n:, 2:] = tokens[:n, 2:]
-            for block, mods, block_linears in zip(self.blocks, block_mods, linears, strict=True):
-                tokens = block.forward_inference(tokens, mods[i], block_linears)
-            return combine(self.final_layer.forward_inference(tokens[:, 2:], final_mods[i], final_linear))
+                    tokens[n:] = tokens[:n]
+            for block, mods, block_linears, kept in zip(
+                self.blocks, block_mods, linears, prefix_qkv, strict=True
+            ):
+                tokens = block.forward_inference(tokens, mods[i], block_linears, prefix_qkv=kept[i])
+            return combine(self.final_layer.forward_inference(tokens, final_mods[i], final_linear))
 
         return ddim_sample_loop(eps_fast, noise, steps) * amask
+
+    def _prefix_qkv(
+        self, prefix: Tensor, block_mods: Sequence[Tensor], linears: Sequence[BlockLinears]
+    ) -> list[Tensor]:
+        """Each block's q, k, v projections ``[S, M, 2, 3H]`` of the condition and state tokens at every
+        step, from one pass over all S steps at once (``prefix`` ``[M, 2, H]``, ``block_mods`` per block
+        ``[S, M, 6, H]``). Under the causal mask those two tokens never see the actions, so they are the
+        same at a step whatever the noisy actions are: the steps then run the 16 action tokens only."""
+        steps, rows = block_mods[0].shape[:2]
+        tokens = prefix.expand(steps, *prefix.shape).reshape(steps * rows, *prefix.shape[1:]).clone()
+        kept: list[Tensor] = []
+        for block, mods, block_linears in zip(self.blocks, block_mods, linears, strict=True):
+            tokens = block.forward_inference(tokens, mods.flatten(0, 1), block_linears, keep_qkv=kept)
+        return [qkv.unflatten(0, (steps, rows)) for qkv in kept]
 
     def _inference_linears(
         self, precision: LinearPrecision = "float32"
@@ -435,7 +453,7 @@ class ActionExpert(nn.Module):
         key = (precision, *((p.data_ptr(), p._version, p.dtype, p.device) for p in self.parameters()))
         cached = _INFERENCE_LINEARS.get(self)
         if cached is None or cached[0] != key:
-            rows = 2 * self.config.num_tokens  # one observation, both CFG branches
+            rows = 2 * (self.config.num_tokens - 2)  # one observation's action tokens, both CFG branches
             linears = [BlockLinears.of(block, rows, precision) for block in self.blocks]
             cached = (key, linears, InferenceLinear(self.final_layer.linear, rows, precision))
             _INFERENCE_LINEARS[self] = cached

@@ -253,19 +253,36 @@ class DiTBlock(nn.Module):
         x = x + gate_msa.unsqueeze(1) * self.attn(modulate(self.norm1(x), shift_msa, scale_msa))
         return x + gate_mlp.unsqueeze(1) * self.mlp(modulate(self.norm2(x), shift_mlp, scale_mlp))
 
-    def forward_inference(self, x: Tensor, mod: Tensor, linears: BlockLinears) -> Tensor:
+    def forward_inference(
+        self,
+        x: Tensor,
+        mod: Tensor,
+        linears: BlockLinears,
+        prefix_qkv: Tensor | None = None,
+        keep_qkv: list[Tensor] | None = None,
+    ) -> Tensor:
         """The same block for sampling, on a fresh ``x`` ``[N, L, H]`` that it updates in place.
 
         ``mod`` ``[N, 6, H]`` holds the six modulation vectors with ``1 + scale`` already added (once per
         call, not per step); ``linears`` are the block's :class:`InferenceLinear` copies.
+
+        Causal attention lets a sequence be split: the first P tokens never see the later ones. With
+        ``prefix_qkv`` ``[N, P, 3H]`` (this block's q, k, v projections of those P tokens, kept by an
+        earlier call through ``keep_qkv``), ``x`` holds only the tokens after them, which attend to the
+        prefix as if the whole sequence ran. ``keep_qkv`` receives this call's q, k, v projections.
         """
         hidden = x.shape[-1]
         shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = mod[:, None].unbind(2)
         with single_thread(x.device):
             h = torch.addcmul(shift_msa, F.layer_norm(x, (hidden,), eps=self.norm1.eps), scale_msa)
         qkv = linears.qkv(h)
+        if keep_qkv is not None:
+            keep_qkv.append(qkv)
         with single_thread(x.device):
-            mixed = self.attn.mix(qkv)
+            if prefix_qkv is None:
+                mixed = self.attn.mix(qkv)
+            else:  # the prefix's rows are recomputed by SDPA (a few rows) and dropped
+                mixed = self.attn.mix(torch.cat([prefix_qkv, qkv], dim=1))[:, prefix_qkv.shape[1] :]
         attended = linears.proj(mixed)
         with single_thread(x.device):
             x.addcmul_(gate_msa, attended)
