@@ -1,6 +1,8 @@
 """``handvla execute --retarget``: a human-action policy (the tiny model's server) drives a generated robot
 hand through `RetargetingDriver`, the joint-space simulated hand as the robot driver."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -20,6 +22,14 @@ from handvla.retarget.robot import Retargeter
 from handvla.retarget.sim_driver import SimulatedJointHand
 
 JOINT_DRIVER = "handvla.retarget.sim_driver:SimulatedJointHand"
+ROBOT_HANDS = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "robot_hands"
+#: The shipped configs of the four hands in ../shared/data/robot_hands, their URDFs and joint counts.
+SHIPPED = {
+    "inspire_hand_right_dexpilot.yml": ("inspire_hand/inspire_hand_right.urdf", 12),
+    "allegro_hand_right.yml": ("allegro_hand/allegro_hand_right.urdf", 16),
+    "leap_hand_right.yml": ("leap_hand/leap_hand_right.urdf", 16),
+    "ability_hand_right.yml": ("ability_hand/ability_hand_right.urdf", 10),
+}
 TOKEN = "s3cret"
 
 
@@ -103,6 +113,27 @@ def test_execute_drives_the_robot_hand_through_retargeting(server, hand, recorde
         np.testing.assert_allclose(q[t], joints, rtol=0, atol=1e-9)
         np.testing.assert_array_equal(run["command_position"][t, 1], targets.position[t % 6, 1])
     np.testing.assert_array_equal(run["state"][1:, 61:64], run["command_position"][:, 1])
+
+
+@pytest.mark.parametrize("config", sorted(SHIPPED))
+def test_execute_drives_the_shipped_hands(server, config, tmp_path):
+    """Each of the four hands, its shipped config unchanged, from the human-action policy (the URDFs
+    name their joints in another order than the retargeter's)."""
+    root = ROBOT_HANDS
+    if not root.is_dir():
+        pytest.skip(f"test data {root} is absent (it lives in ../shared/data, never in the repo)")
+    urdf, dof = SHIPPED[config]
+    log = tmp_path / "robot.npz"
+    result = _execute(
+        server, "--driver", JOINT_DRIVER, "--driver-arg", f"urdf={root / urdf}", "--driver-arg", f"log={log}",
+        "--retarget", config, "--urdf-dir", str(root), "--steps", "7",
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert "ran 7 steps, 2 policy requests" in result.output and "Unable to resolve" not in result.output
+    run = np.load(log)
+    q, (lo, hi) = run["command_joints"][:, 1], run["joint_limits"].T
+    assert q.shape == (7, dof) and run["command_mask"][:, 1].all()
+    assert np.all(q >= lo) and np.all(q <= hi)
 
 
 def test_retargeting_driver_sends_in_the_driver_joint_order(hand):
