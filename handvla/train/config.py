@@ -59,7 +59,9 @@ class DataSection:
     ``statistics``: ``"compute"`` (over the training split), ``"init"`` (the initial model's) or a
     statistics JSON file. ``statistics_subsample`` < 1 computes them on a seeded ``ceil(f × E)``-episode
     subset of each human dataset (robot data is always taken whole); ``statistics_workers`` processes
-    per rank compute them (``None``: the CPUs of this process divided by the ranks of the node).
+    per rank compute them (``None``: the CPUs of this process divided by the ranks of the node);
+    ``statistics_virtual_camera`` sees each human sample through the training virtual camera first, as
+    the official statistics (several times the cost; False leaves the camera's rotations out).
     ``val_fraction`` of each dataset's episodes (rounded down) go to validation.
     ``data_fraction`` < 1 trains on a nested seeded subset of the remaining episodes (data scaling).
     ``embodiment``: the robot hand of teleoperation data (directories of ``*.h5``, LeRobot datasets).
@@ -74,6 +76,7 @@ class DataSection:
     statistics: str = "compute"
     statistics_subsample: float = 1.0
     statistics_workers: int | None = None
+    statistics_virtual_camera: bool = True
     val_fraction: float = 0.0
     data_fraction: float = 1.0
     split_seed: int = 0

@@ -234,11 +234,13 @@ def compute_statistics(
     rank: int = 0,
     world_size: int = 1,
     gather: Gather | None = None,
+    virtual_camera: bool = True,
 ) -> Statistics:
     """Statistics of the training split of every dataset, combined with the mixture weights (each
     dataset weighs its training samples × its weight). Streamed and parallel over ``workers``
     processes and the ranks (`handvla.data.statistics`): every rank returns the same result;
-    ``subsample`` < 1 takes a seeded episode subset of each human dataset."""
+    ``subsample`` < 1 takes a seeded episode subset of each human dataset; ``virtual_camera``: human
+    samples through the training virtual camera, as the official statistics."""
     stats, sizes = [], []
     for src in sources:
         val = set(split.get(src.name, ()))
@@ -255,7 +257,9 @@ def compute_statistics(
             sizes.append(samples)
         else:
             stats.append(
-                source_statistics(src.source, val, subsample, seed, workers, rank, world_size, gather)
+                source_statistics(
+                    src.source, val, subsample, seed, workers, rank, world_size, gather, virtual_camera
+                )
             )
             sizes.append(len(_train_frames(src, val)))
     if len(stats) == 1:

@@ -391,6 +391,7 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
             env.rank,
             env.world_size,
             _all_gather,
+            config.data.statistics_virtual_camera,
         )
     elif config.data.statistics == "init":
         if init_stats is None:
