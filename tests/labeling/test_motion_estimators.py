@@ -10,11 +10,19 @@ import numpy as np
 import pytest
 from hand_model import needs_model
 from typer.testing import CliRunner
-from upstream_formats import episode_cam_hands, hawor_params, mano_joints, rebased, write_hawor, write_megasam
+from upstream_formats import (
+    episode_cam_hands,
+    hawor_params,
+    mano_joints,
+    rebased,
+    write_hawor,
+    write_hawor_world,
+    write_megasam,
+)
 
 from handvla.cli import app
 from handvla.episodes import make_synthetic_episode, read_episode
-from handvla.geometry import geodesic_angle, resize_intrinsics
+from handvla.geometry import geodesic_angle, invert_se3, resize_intrinsics
 from handvla.hands import load_mano_model, write_synthetic_mano
 from handvla.perception import estimators as est_module
 from handvla.perception.estimators import (
@@ -313,3 +321,20 @@ def test_process_with_estimator_templates(generated, tmp_path):
     motion = read_episode(tmp_path / "ds" / "work" / "clip" / "motion.npy")
     check_cameras(motion, g["ep"].extrinsics)
     check_hands_cam(motion, g["hands"], g["mano"])
+
+
+def test_hawor_infilled_world_result(generated, tmp_path):
+    """``hawor:DIR?infilled``: HaWoR's world result brought back through its own SLAM cameras (another
+    world and scale than MegaSaM's) gives the same camera-space hands."""
+    g = generated
+    hawor = write_hawor(tmp_path / "clip", g["hands"], g["mano"], focal=float(g["K"][0, 0]))
+    c2w = invert_se3(g["ep"].extrinsics)
+    write_hawor_world(hawor, g["hands"], g["mano"], c2w, scale=1.7)
+    out = tmp_path / "ep.npy"
+    run_motion([
+        g["video"], "--out", out, "--poses", f"megasam:{g['root'] / 'clip_metric.npz'}?metric",
+        "--hands", f"hawor:{hawor}?infilled", "--mano", g["root"] / "mano",
+    ])  # fmt: skip
+    ep = read_episode(out)
+    check_cameras(ep, g["ep"].extrinsics)
+    check_hands_cam(ep, g["hands"], g["mano"])
