@@ -230,22 +230,12 @@ def fit_hand(
     solver = (
         {"tr_solver": "lsmr", "tr_options": {"maxiter": LSMR_ITERATIONS}} if T > 1 else {"tr_solver": "exact"}
     )
-    free = np.ones((T, FRAME_DOF), dtype=bool)
     if not fit_root:
-        free[:, :_ROOT_DOF] = False
         problem.x0[-1] = np.log(hand_length(skeleton) / MEAN_HAND_LENGTH)
-    free = np.concatenate([free.ravel(), [fit_root]])
-    full = problem.x0.copy()
-
-    def expand(x: np.ndarray) -> np.ndarray:
-        out = full.copy()
-        out[free] = x
-        return out
-
-    fit = least_squares(lambda x: problem.residuals(expand(x)), problem.x0[free],
-                        jac=lambda x: problem.jacobian(expand(x))[:, free], method="trf", x_scale="jac",
-                        max_nfev=max_nfev, **solver)  # fmt: skip
-    xs = expand(fit.x)
+    problem.free(np.arange(0 if fit_root else _ROOT_DOF, FRAME_DOF), size=fit_root)
+    fit = least_squares(problem.reduced_residuals, problem.reduce(problem.x0), jac=problem.jacobian,
+                        method="trf", x_scale="jac", max_nfev=max_nfev, **solver)  # fmt: skip
+    xs = problem.expand(fit.x)
     p, log_s = xs[:-1].reshape(T, FRAME_DOF), float(xs[-1])
     s = float(np.exp(log_s))
     root, pose, wrist = problem.pose(p)
@@ -286,6 +276,25 @@ class _Problem:
         self.x0 = np.concatenate([x0.ravel(), [0.0]])
         self.steps = T - 1
         self.link = np.ones(T - 1) if linked is None else np.asarray(linked, dtype=np.float64).reshape(T - 1)
+
+    def free(self, per_frame: np.ndarray, size: bool) -> None:
+        """Fit only the per-frame parameters ``per_frame`` (indices into a frame's) and, with ``size``,
+        the size; the others stay at `x0`."""
+        self.free_k, self.free_size = np.asarray(per_frame, dtype=int), bool(size)
+        mask = np.zeros((self.T, FRAME_DOF), dtype=bool)
+        mask[:, self.free_k] = True
+        self.mask = np.concatenate([mask.ravel(), [self.free_size]])
+
+    def reduce(self, x: np.ndarray) -> np.ndarray:
+        return x[self.mask]
+
+    def expand(self, x: np.ndarray) -> np.ndarray:
+        out = self.x0.copy()
+        out[self.mask] = x
+        return out
+
+    def reduced_residuals(self, x: np.ndarray) -> np.ndarray:
+        return self.residuals(self.expand(x))
 
     def pose(self, p: np.ndarray, frames: np.ndarray | None = None):
         frames = np.arange(self.T) if frames is None else frames
@@ -334,19 +343,24 @@ class _Problem:
         return np.concatenate(parts)
 
     def jacobian(self, x: np.ndarray):
-        T, n = self.T, FRAME_DOF
-        p, log_s = self._split(x)
-        frames = np.tile(np.arange(T), n + 2)
-        batch = np.tile(p, (n + 2, 1, 1))
-        log_sizes = np.full((n + 2, T), log_s)
-        for k in range(n):
-            batch[k + 1, :, k] += self.STEP
-        log_sizes[n + 1] += self.STEP
-        res, rel, logz = self.frame_terms(batch.reshape(-1, n), log_sizes.ravel(), frames)
+        """The Jacobian of `residuals` with respect to the free parameters (`free`), at the reduced
+        ``x``."""
+        T, ks, with_s = self.T, self.free_k, self.free_size
+        m = len(ks)
+        p, log_s = self._split(self.expand(x))
+        n_batch = 1 + m + int(with_s)
+        frames = np.tile(np.arange(T), n_batch)
+        batch = np.tile(p, (n_batch, 1, 1))
+        log_sizes = np.full((n_batch, T), log_s)
+        for j, k in enumerate(ks):
+            batch[j + 1, :, k] += self.STEP
+        if with_s:
+            log_sizes[-1] += self.STEP
+        res, rel, _ = self.frame_terms(batch.reshape(-1, FRAME_DOF), log_sizes.ravel(), frames)
         R = res.shape[1]
-        res, rel, logz = res.reshape(n + 2, T, R), rel.reshape(n + 2, T, 63), logz.reshape(n + 2, T)
-        d_res = (res[1:] - res[0]) / self.STEP  # (n + 1, T, R): own parameters, then the size
-        d_rel = (rel[1:] - rel[0]) / self.STEP
+        res, rel = res.reshape(n_batch, T, R), rel.reshape(n_batch, T, 63)
+        d_res = np.moveaxis((res[1:] - res[0]) / self.STEP, 0, -1)  # (T, R, free columns of a frame)
+        d_rel = np.moveaxis((rel[1:] - rel[0]) / self.STEP, 0, -1)
         rows, cols, vals = [], [], []
 
         def add(row0: np.ndarray, col: np.ndarray, block: np.ndarray) -> None:
@@ -357,23 +371,25 @@ class _Problem:
             cols.append(col[tt, cc].ravel())
             vals.append(block.ravel())
 
-        own = np.arange(T)[:, None] * n + np.arange(n)[None]
-        with_size = np.concatenate([own, np.full((T, 1), T * n)], axis=1)
-        add(np.arange(T) * R, with_size, np.moveaxis(d_res, 0, -1))
-        add(np.array([T * R]), np.array([[T * n]]), np.full((1, 1, 1), 1.0 / HAND_SIZE_LOG_SD))
+        own = np.arange(T)[:, None] * m + np.arange(m)[None]
+        cols_t = np.concatenate([own, np.full((T, 1), T * m)], axis=1) if with_s else own
+        add(np.arange(T) * R, cols_t, d_res)
+        if with_s:
+            add(np.array([T * R]), np.array([[T * m]]), np.full((1, 1, 1), 1.0 / HAND_SIZE_LOG_SD))
         if self.steps:
             r0 = T * R + 1
             g = (self.link / JOINT_STEP_SD)[:, None, None]
             step_rows = r0 + np.arange(self.steps) * 63
-            d_own = np.moveaxis(d_rel, 0, -1)  # (T, 63, n + 1)
-            add(step_rows, with_size[1:], g * d_own[1:])
-            add(step_rows, with_size[:-1], -g * d_own[:-1])
-            r1 = r0 + self.steps * 63
-            gz = (self.link / DEPTH_STEP_SD)[:, None, None]
-            one = np.ones((self.steps, 1, 1))
-            add(r1 + np.arange(self.steps), own[1:, 5:6], gz * one)
-            add(r1 + np.arange(self.steps), own[:-1, 5:6], -gz * one)
+            add(step_rows, cols_t[1:], g * d_rel[1:])
+            add(step_rows, cols_t[:-1], -g * d_rel[:-1])
+            depth = np.flatnonzero(ks == 5)
+            if depth.size:
+                r1 = r0 + self.steps * 63
+                gz = (self.link / DEPTH_STEP_SD)[:, None, None]
+                one = np.ones((self.steps, 1, 1))
+                add(r1 + np.arange(self.steps), own[1:, depth], gz * one)
+                add(r1 + np.arange(self.steps), own[:-1, depth], -gz * one)
         n_rows = T * R + 1 + self.steps * 64
         jac = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                         shape=(n_rows, T * n + 1)).tocsr()  # fmt: skip
+                         shape=(n_rows, T * m + int(with_s))).tocsr()  # fmt: skip
         return jac if T > 1 else jac.toarray()
