@@ -191,6 +191,9 @@ def episodes_export_official(
             help="The official dataset name to export as (it fixes the video folder and extension).",
         ),
     ] = DEFAULT_EXPORT_NAME,
+    workers: Annotated[
+        int, typer.Option(help="Worker processes of the statistics (1: in this process).")
+    ] = 1,
 ) -> None:
     """Write the official layout: episodes linked under official names, the videos linked or re-muxed
     (never re-encoded) into the name's video folder with the extension the official loader wants, and
@@ -198,7 +201,7 @@ def episodes_export_official(
     from handvla.data.export_official import export_official
 
     with clean_errors():
-        result = export_official(dataset, root, official_name.value)
+        result = export_official(dataset, root, official_name.value, workers=workers)
     typer.echo(
         f"wrote {result.annotation}, {result.statistics} and {result.linked + result.remuxed} videos under "
         f"{result.video_dir} ({result.linked} linked, {result.remuxed} re-muxed)"

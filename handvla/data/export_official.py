@@ -64,9 +64,10 @@ def statistics_file(root: str | Path, official_name: str) -> Path:
 
 
 def export_official(
-    dataset_dir: str | Path, root: str | Path, official_name: str = DEFAULT_OFFICIAL_NAME
+    dataset_dir: str | Path, root: str | Path, official_name: str = DEFAULT_OFFICIAL_NAME, workers: int = 1
 ) -> ExportResult:
-    """Write the official layout of ``dataset_dir`` under ``root`` as dataset ``official_name``.
+    """Write the official layout of ``dataset_dir`` under ``root`` as dataset ``official_name``; the
+    statistics (through the training virtual camera, as the official) over ``workers`` processes.
 
     Refuses an existing ``Annotation/{official_name}`` (it may hold official data) and an existing
     video file of another origin; videos our dataset names by a split-part rule are refused too."""
@@ -110,7 +111,8 @@ def export_official(
             name, _ = video_file_name(OFFICIAL_VIDEO_RULES[prefix], video, 0)
             counts[place_video(source, video_dir / name)] += 1
         files = {str(i): dataset.episodes_dir / f"{i}.npy" for i in index.index_to_episode_id}
-        stats = source_statistics(EpisodeSource(f"{official_name}_angle", dataset.root, files, index, []))
+        episode_source = EpisodeSource(f"{official_name}_angle", dataset.root, files, index, [])
+        stats = source_statistics(episode_source, workers=workers)
         stats_path = statistics_file(root, official_name)
         stats.save(stats_path)
         os.rename(staging, annotation)

@@ -140,7 +140,9 @@ def open_sources(path: str | Path, clip_len: int | None = None) -> list[EpisodeS
         ]
     if (path / "Annotation").is_dir():
         sources = []
-        for sub in sorted(p for p in (path / "Annotation").iterdir() if (p / EPISODES_DIR).is_dir()):
+        # hidden folders are not datasets (e.g. an export's staging folder left by a crash)
+        subs = [p for p in (path / "Annotation").iterdir() if not p.name.startswith(".")]
+        for sub in sorted(p for p in subs if (p / EPISODES_DIR).is_dir()):
             sources.extend(open_sources(sub, clip_len))
         if not sources:
             raise SourceError(

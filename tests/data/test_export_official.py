@@ -106,6 +106,10 @@ def test_export_official_default_name_and_refusals(tmp_path):
     assert (tmp_path / "root/Video/Ego4D_root/vid0.mp4").resolve() == (
         tmp_path / "d/videos/vid0.MP4"
     ).resolve()
+    # a staging folder left behind by a crash is not read as a dataset
+    (tmp_path / "root/Annotation/.ego4d_other.0123.tmp/episodic_annotations").mkdir(parents=True)
+    (exported,) = open_sources(tmp_path / "root")
+    assert exported.name == "ego4d-other" and len(exported) > 0
     # exporting again over the same name is refused (it may be official data), nothing is touched
     again = CliRunner().invoke(
         app, ["episodes", "export-official", str(tmp_path / "d"), str(tmp_path / "root")]
