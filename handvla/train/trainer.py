@@ -28,6 +28,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from handvla.actions.normalization import Statistics
+from handvla.data import keys
 from handvla.data.collate import VLACollator
 from handvla.model.checkpoints import (
     import_official,
@@ -115,6 +116,11 @@ def _all_mean(values: torch.Tensor, env: Dist) -> torch.Tensor:
         dist.all_reduce(values)
         values /= env.world_size
     return values
+
+
+def _all_sum(value: float, env: Dist) -> float:
+    """``value`` summed over the ranks."""
+    return float(_all_mean(torch.tensor([float(value)], device=env.device), env).item()) * env.world_size
 
 
 def _all_gather(obj: object) -> list[object]:
@@ -544,18 +550,21 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
         return Path(path)
 
     step = start_step
+    fallbacks = 0  # centre-crop fallbacks of the augmentation (all ranks) since the last record
     iterator = iter(loader)
     try:
         while step < config.max_steps:
             schedule.apply(step)
             t_start = time.perf_counter()
             wait = 0.0
+            step_fallbacks = 0
             micro_losses = []
             components: dict[str, float] = {}
             for m in range(accumulation):
                 t_wait = time.perf_counter()
                 batch = next(iterator)
                 wait += time.perf_counter() - t_wait
+                step_fallbacks += int(batch.get(keys.AUGMENT_FALLBACKS, 0))
                 batch = {
                     k: v.to(env.device, non_blocking=True) if torch.is_tensor(v) else v
                     for k, v in batch.items()
@@ -576,6 +585,7 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
                     components[k] = components.get(k, 0.0) + float(v.detach()) / accumulation
             local = torch.stack(micro_losses).mean().reshape(1).to(env.device)
             mean_loss = float(_all_mean(local, env).item())
+            fallbacks += round(_all_sum(step_fallbacks, env))
             if fsdp:
                 grad_norm = torch.nn.utils.clip_grad_norm_(
                     [p for p in model.parameters() if p.requires_grad], config.optim.grad_clip
@@ -617,11 +627,13 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
                     "grad_norm": grad_norm,
                     "samples_per_s": config.total_batch_size / elapsed,
                     "data_wait_s": wait,
+                    keys.AUGMENT_FALLBACKS: fallbacks,
                     "step_time_s": elapsed,
                     "epoch": batches.position(step - 1)["epoch"],
                     **({"val_loss": val_loss} if val_loss is not None else {}),
                 }
                 loggers.log(record)
+                fallbacks = 0
                 bar.set_postfix(
                     loss=f"{mean_loss:.4f}",
                     lr_bb=f"{record['lr_backbone']:.1e}",
