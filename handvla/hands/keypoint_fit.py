@@ -63,6 +63,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
 from scipy.spatial.transform import Rotation
+from threadpoolctl import threadpool_limits
 
 from handvla.hands.ik import solve_ik
 from handvla.hands.joints import MANO_PARENTS, MANO_TIP_PARENTS
@@ -233,8 +234,9 @@ def fit_hand(
     if not fit_root:
         problem.x0[-1] = np.log(hand_length(skeleton) / MEAN_HAND_LENGTH)
     problem.free(np.arange(0 if fit_root else _ROOT_DOF, FRAME_DOF), size=fit_root)
-    fit = least_squares(problem.reduced_residuals, problem.reduce(problem.x0), jac=problem.jacobian,
-                        method="trf", x_scale="jac", max_nfev=max_nfev, **solver)  # fmt: skip
+    with threadpool_limits(1):  # the same iterates on any machine; the vectors are too small to share
+        fit = least_squares(problem.reduced_residuals, problem.reduce(problem.x0), jac=problem.jacobian,
+                            method="trf", x_scale="jac", max_nfev=max_nfev, **solver)  # fmt: skip
     xs = problem.expand(fit.x)
     p, log_s = xs[:-1].reshape(T, FRAME_DOF), float(xs[-1])
     s = float(np.exp(log_s))

@@ -68,7 +68,7 @@ from handvla.hands.synthetic import synthetic_rest_skeleton
 
 DEFAULT_HAND_SCALE = 1.08
 FINGER_BASES = (1, 5, 9, 13, 17)  # OpenPose: thumb CMC and the four MCPs
-VIDEO_FIT_EVALUATIONS = 15  # solver evaluations of the finger fit per track (its cost per frame)
+VIDEO_FIT_EVALUATIONS = 6  # solver evaluations of the finger fit per track (its cost per frame)
 PALM_BONES = ((0, 1), (0, 5), (0, 9), (0, 13), (0, 17), (5, 9), (9, 13), (13, 17))
 
 
