@@ -1,7 +1,8 @@
 """Training checkpoints: ``RUN_DIR/checkpoints/step-XXXXXXXX/`` written atomically (a temp dir renamed
 into place), holding
 
-* ``model.safetensors`` — every weight (the tied ``lm_head`` stored once, as ``embed_tokens``);
+* ``model.safetensors`` (`handvla.file_names.WEIGHTS_FILE`) — every weight (the tied ``lm_head``
+  stored once, as ``embed_tokens``);
 * ``optimizer.pt`` — the full (unsharded) optimiser state, loadable with ``weights_only=True``;
 * ``rng-rank{r}.pt`` — each rank's torch / CUDA / numpy / python RNG states;
 * ``state.json`` — step, sampler position, schedule state, world size (written last).
@@ -24,7 +25,7 @@ from handvla.model.checkpoints import EMBED_KEY, TIED_KEY
 
 CHECKPOINT_DIR = "checkpoints"
 STATE_FILE = "state.json"
-WEIGHTS_FILE = "model.safetensors"
+
 OPTIMIZER_FILE = "optimizer.pt"
 
 

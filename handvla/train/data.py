@@ -36,10 +36,11 @@ from handvla.data.lerobot.robot import LEROBOT_PREFIX, LeRobotFrameDataset, LeRo
 from handvla.data.mixture import WeightedMixtureSampler, mixture_weights
 from handvla.data.sources import EpisodeSource, SourceError, open_sources
 from handvla.data.statistics import Gather, accumulate, finish_robot, robot_tasks, source_statistics
+from handvla.data.transforms import TransformStack
+from handvla.episodes.atomic import atomic_write_text
+from handvla.file_names import SPLIT_FILE
 from handvla.json_io import JSONFileError, read_json
 from handvla.train.config import DataSection
-
-SPLIT_FILE = "split.json"
 
 
 class DataError(ValueError):
@@ -188,9 +189,7 @@ def write_split(
         },
     }
     path = run_dir / SPLIT_FILE
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(payload, indent=1))
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(payload, indent=1))
     return path
 
 
@@ -317,8 +316,11 @@ def build_datasets(
     data: DataSection,
     seed: int,
     load_images: bool = True,
+    transforms: TransformStack | None = None,
 ) -> DrawMixture:
-    """The training frames of every dataset, normalised with ``statistics``."""
+    """The training frames of every dataset, normalised with ``statistics`` through ``transforms``
+    (the stack the trainer writes into the model directory; by default the `default_stack` of the
+    statistics and the embodiment)."""
     augment = (
         AugmentConfig(color_prob=data.color_prob, state_mask_prob=data.state_mask_prob)
         if data.augment
@@ -337,15 +339,21 @@ def build_datasets(
             if not files:
                 raise DataError(f"{src.root}: no training episodes left after the validation split")
             ds = RobotFrameDataset(
-                files, statistics, load_embodiment(data.embodiment), load_images=load_images, name=src.name
+                files,
+                statistics,
+                load_embodiment(data.embodiment),
+                load_images=load_images,
+                name=src.name,
+                transforms=transforms,
             )
         else:
             frames = _train_frames(src, val)
             if not len(frames):
                 raise DataError(f"{src.root}: no training samples left after the validation split")
-            ds = FrameSubset(
-                HumanFrameDataset(src.source, statistics, augment, load_images=load_images, seed=seed), frames
+            human = HumanFrameDataset(
+                src.source, statistics, augment, load_images=load_images, seed=seed, transforms=transforms
             )
+            ds = FrameSubset(human, frames)
         out.append(ds)
     return DrawMixture(out)
 

@@ -6,6 +6,10 @@ after backward only, the official ``shard-grad-op``). Mixed precision = bf16 aut
 tower and language model on CUDA (fp32 master weights, fp32 DiT and FoV MLP, as official); CPU runs
 are fp32. Per optimiser step: ``A`` micro-batches per rank (``A = total / (batch × world)``), each
 loss divided by ``A``; gradients clipped to ``optim.grad_clip``; lrs from `BackboneFreezeSchedule`.
+
+A run is a `RunSetup` (config, data, split, statistics, the transform stack its datasets and its model
+directory share) and a `RunState` (model, optimiser, sampler position, RNG) that `train_step` advances
+one optimiser step at a time and `save_checkpoint` writes; resuming restores every part of it.
 """
 
 from __future__ import annotations
@@ -27,9 +31,13 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from handvla.actions.embodiments import load_embodiment
 from handvla.actions.normalization import Statistics
 from handvla.data import keys
 from handvla.data.collate import VLACollator
+from handvla.data.transforms import TransformStack, default_stack
+from handvla.episodes.atomic import atomic_write_text
+from handvla.file_names import CONFIG_FILE, METRICS_FILE, MODEL_DIR, SPLIT_FILE, STATISTICS_FILE, WEIGHTS_FILE
 from handvla.model.checkpoints import (
     import_official,
     init_model,
@@ -43,6 +51,7 @@ from handvla.train.config import ConfigError, TrainConfig, config_from_dict
 from handvla.train.data import (
     DataSpec,
     MicroBatchSchedule,
+    TrainSource,
     build_datasets,
     compute_statistics,
     discover_sources,
@@ -54,11 +63,6 @@ from handvla.train.data import (
 )
 from handvla.train.optim import BackboneFreezeSchedule, make_optimizer, set_trainable
 from handvla.train.validation import build_validation_set, validation_loss
-
-CONFIG_FILE = "config.json"
-STATISTICS_FILE = "statistics.json"
-METRICS_FILE = "metrics.jsonl"
-MODEL_DIR = "model"
 
 
 class TrainingError(RuntimeError):
@@ -233,9 +237,7 @@ def _truncate_metrics(path: Path, step: int) -> None:
     lines = [line for line in path.read_text().splitlines() if line.strip()]
     kept = [line for line in lines if json.loads(line).get("step", 0) <= step]
     if len(kept) != len(lines):
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text("".join(line + "\n" for line in kept))
-        tmp.replace(path)
+        atomic_write_text(path, "".join(line + "\n" for line in kept))
 
 
 class Loggers:
@@ -292,12 +294,6 @@ class Loggers:
 
 
 # ------------------------------------------------------------------ run setup
-
-
-def _write_json_atomic(path: Path, payload: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=1))
-    tmp.replace(path)
 
 
 def _resolve_run(
@@ -361,7 +357,75 @@ def train(
             dist.destroy_process_group()
 
 
-def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) -> TrainResult:
+@dataclass
+class RunSetup:
+    """What a run is made of before any model step: its resolved config and data, the split and
+    statistics (written to the run directory), the transform stack the datasets and the final model
+    directory share, and the checkpoint it resumes from (None for a new run)."""
+
+    config: TrainConfig
+    data: list[DataSpec]
+    sources: list[TrainSource]
+    split: dict[str, list[str]]
+    excluded: dict[str, list[str]]
+    robot: bool
+    accumulation: int
+    latest: Path | None
+    statistics: Statistics | None = None
+    transforms: TransformStack | None = None
+
+
+@dataclass
+class RunState:
+    """What a run carries from one optimiser step to the next and saves in a checkpoint: the model
+    (and its DDP / FSDP wrapper), the optimiser and its lr schedule, the sampler position (``batches``
+    at ``step``) and the RNG (this process's torch / numpy / python states, `rng_state`; the DiT noise
+    of each micro-batch is seeded from its global index, so it needs no state)."""
+
+    model: VLA
+    wrapped: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    schedule: BackboneFreezeSchedule
+    batches: MicroBatchSchedule
+    step: int
+    strategy: str
+    accumulation: int
+
+    @property
+    def fsdp(self) -> bool:
+        return self.strategy == "fsdp"
+
+    def rng_state(self) -> dict[str, Any]:
+        return ckpt.rng_state()
+
+    def checkpoint_state(self, world_size: int) -> dict[str, Any]:
+        """The ``state.json`` of a checkpoint at the current step."""
+        return {
+            "step": self.step,
+            "sampler": self.batches.position(self.step),
+            "schedule": self.schedule.state_dict(),
+            "world_size": world_size,
+            "accumulation": self.accumulation,
+        }
+
+
+@dataclass
+class StepResult:
+    """One optimiser step: the mean loss over ranks and micro-batches, the loss components (this
+    rank's mean), the clipped gradient norm, the time spent waiting for data and in total (s), and how
+    many of the step's samples (all ranks) had their augmentation fall back to the centre crop."""
+
+    loss: float
+    components: dict[str, float]
+    grad_norm: float
+    data_wait_s: float
+    step_time_s: float
+    augment_fallbacks: int
+
+
+def _prepare_run(config, data, run_dir, init, resume, overrides, env: Dist) -> RunSetup:
+    """Config, data, accumulation and split of a new or resumed run (statistics come later, once the
+    initial model is known: `_run_statistics`)."""
     config, data, init, latest = _resolve_run(config, data, run_dir, init, resume, overrides)
     if init is not None:
         config.model.init = init
@@ -377,20 +441,24 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
 
     sources = discover_sources(data, config.data)
     robot = sources[0].kind == "robot"
-    if latest is not None and (run_dir / ckpt.CHECKPOINT_DIR).exists() and (run_dir / "split.json").is_file():
+    if latest is not None and (run_dir / ckpt.CHECKPOINT_DIR).exists() and (run_dir / SPLIT_FILE).is_file():
         split = read_split(run_dir)
     else:
         split = make_split(sources, config.data.val_fraction, config.data.split_seed)
     excluded = training_exclusions(sources, split, config.data.data_fraction, config.data.split_seed)
+    return RunSetup(config, data, sources, split, excluded, robot, accumulation, latest)
 
-    model, init_stats = build_model(config, config.model.init, run_dir)
+
+def _run_statistics(setup: RunSetup, init_stats: Statistics | None, run_dir: Path, env: Dist) -> Statistics:
+    """The run's statistics: the saved ones on resume, else computed, the initial model's, or a file."""
+    config = setup.config
     statistics_path = run_dir / STATISTICS_FILE
-    if latest is not None and statistics_path.is_file():
+    if setup.latest is not None and statistics_path.is_file():
         statistics = Statistics.load(statistics_path)
     elif config.data.statistics == "compute":
         statistics = compute_statistics(
-            sources,
-            excluded,
+            setup.sources,
+            setup.excluded,
             config.data.statistics_subsample,
             config.data.split_seed,
             config.data.statistics_workers or _statistics_workers(),
@@ -405,27 +473,38 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
         statistics = init_stats
     else:
         statistics = Statistics.load(config.data.statistics)
-    statistics.expect("robot" if robot else "human")
+    statistics.expect("robot" if setup.robot else "human")
+    return statistics
 
+
+def _write_run_files(setup: RunSetup, run_dir: Path, env: Dist) -> None:
+    """Rank 0: the run's ``config.json`` (with the data, init and world size), split and statistics."""
+    config = setup.config
     if env.is_main:
         record = config.to_dict()
         record["run"] = {
-            "data": [{"path": str(d.path.resolve()), "weight": d.weight, "format": d.format} for d in data],
+            "data": [
+                {"path": str(d.path.resolve()), "weight": d.weight, "format": d.format} for d in setup.data
+            ],
             "init": config.model.init,
             "world_size": env.world_size,
-            "accumulation": accumulation,
+            "accumulation": setup.accumulation,
         }
-        _write_json_atomic(run_dir / CONFIG_FILE, record)
-        write_split(run_dir, sources, split, config.data.split_seed)
-        statistics.save(statistics_path)
+        atomic_write_text(run_dir / CONFIG_FILE, json.dumps(record, indent=1))
+        write_split(run_dir, setup.sources, setup.split, config.data.split_seed)
+        setup.statistics.save(run_dir / STATISTICS_FILE)
     env.barrier()
 
-    # model setup
-    model.config.loss_type = config.model.loss_type or ("robot" if robot else "human")
+
+def _configure_model(model: VLA, setup: RunSetup, env: Dist) -> tuple[torch.nn.Module, str]:
+    """Loss type, checkpoint weights, trainable parts, precision, activation checkpointing, device
+    and the DDP / FSDP wrapper; returns ``(wrapped model, strategy)``."""
+    config, latest = setup.config, setup.latest
+    model.config.loss_type = config.model.loss_type or ("robot" if setup.robot else "human")
     model.config.repeated_diffusion_steps = config.model.repeated_diffusion_steps
-    model.config.embodiment = config.data.embodiment if robot else model.config.embodiment
+    model.config.embodiment = config.data.embodiment if setup.robot else model.config.embodiment
     if latest is not None:
-        load_weights_strict(model, ckpt.load_weights(latest / ckpt.WEIGHTS_FILE), latest)
+        load_weights_strict(model, ckpt.load_weights(latest / WEIGHTS_FILE), latest)
     set_trainable(model, config.model.freeze_option)
     cuda = env.device.type == "cuda"
     bf16 = config.precision == "bf16" or (config.precision == "auto" and cuda)
@@ -439,77 +518,214 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
         else:
             lm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
     model.to(env.device).train()
-    processor = model.processor
 
     strategy = config.strategy
     if strategy == "auto":
         strategy = "ddp" if env.world_size > 1 else "none"
     if env.world_size == 1:
         strategy = "none"
-    fsdp = strategy == "fsdp"
     wrapped: torch.nn.Module = model
     if strategy == "ddp":
         wrapped = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[env.device.index] if cuda else None
         )
-    elif fsdp:
+    elif strategy == "fsdp":
         _fsdp_wrap(model)
+    return wrapped, strategy
 
+
+def _optimizer_state(
+    model: VLA, setup: RunSetup, strategy: str, env: Dist
+) -> tuple[torch.optim.Optimizer, BackboneFreezeSchedule, int, dict[str, Any] | None]:
+    """The optimiser and its schedule, restored with the step and this rank's RNG from the checkpoint
+    on resume (the checkpoint's ``state.json`` is returned too), else the RNG seeded."""
+    config, latest = setup.config, setup.latest
     optimizer = make_optimizer(model, config.optim)
     schedule = BackboneFreezeSchedule(optimizer, config.optim.llm_freeze_step)
-    start_step = 0
-    if latest is not None:
-        state = ckpt.read_state(latest)
-        opt_state = torch.load(latest / ckpt.OPTIMIZER_FILE, map_location="cpu", weights_only=True)
-        _load_optimizer(model, optimizer, opt_state, fsdp)
-        schedule.load_state_dict(state["schedule"])
-        start_step = int(state["step"])
-        rng_file = latest / f"rng-rank{env.rank}.pt"
-        if rng_file.is_file():
-            ckpt.set_rng_state(torch.load(rng_file, weights_only=True))
-    else:
+    if latest is None:
         torch.manual_seed(config.seed + env.rank)
+        return optimizer, schedule, 0, None
+    state = ckpt.read_state(latest)
+    opt_state = torch.load(latest / ckpt.OPTIMIZER_FILE, map_location="cpu", weights_only=True)
+    _load_optimizer(model, optimizer, opt_state, strategy == "fsdp")
+    schedule.load_state_dict(state["schedule"])
+    rng_file = latest / f"rng-rank{env.rank}.pt"
+    if rng_file.is_file():
+        ckpt.set_rng_state(torch.load(rng_file, weights_only=True))
+    return optimizer, schedule, int(state["step"]), state
 
-    # data
-    mixture = build_datasets(sources, excluded, statistics, config.data, seed=config.seed)
+
+def _micro_batches(
+    setup: RunSetup, sizes: list[int], step: int, saved: dict[str, Any] | None, env: Dist
+) -> MicroBatchSchedule:
+    """This rank's micro-batch stream over datasets of ``sizes``, positioned at ``step`` (checked
+    against the checkpoint's ``state.json`` ``saved`` on resume)."""
+    config = setup.config
     batches = MicroBatchSchedule(
-        mixture.sizes,
-        [s.weight for s in sources],
-        micro,
-        accumulation,
+        sizes,
+        [s.weight for s in setup.sources],
+        config.batch_size,
+        setup.accumulation,
         env.world_size,
         env.rank,
         seed=config.seed,
     )
-    if latest is not None:
-        saved = state["sampler"]
-        if saved["steps_per_epoch"] != batches.steps_per_epoch or saved["seed"] != batches.sampler.seed:
+    if saved is not None:
+        sampler = saved["sampler"]
+        if sampler["steps_per_epoch"] != batches.steps_per_epoch or sampler["seed"] != batches.sampler.seed:
             raise TrainingError(
-                f"{latest}: the data changed since the checkpoint (steps per epoch "
-                f"{saved['steps_per_epoch']} then, {batches.steps_per_epoch} now)"
+                f"{setup.latest}: the data changed since the checkpoint (steps per epoch "
+                f"{sampler['steps_per_epoch']} then, {batches.steps_per_epoch} now)"
             )
-    batches.set_step(start_step)
-    validation = None
-    if config.eval_steps > 0:
-        validation = build_validation_set(
-            sources, split, statistics, config.data, config.eval_samples, config.seed
+    batches.set_step(step)
+    return batches
+
+
+def train_step(state: RunState, iterator: Any, config: TrainConfig, env: Dist) -> StepResult:
+    """One optimiser step of ``state`` on the next ``accumulation`` micro-batches of ``iterator``:
+    forward / backward of each (DDP syncs on the last), the mean loss over ranks, gradient clipping,
+    the optimiser update; ``state.step`` advances by one. A non-finite loss or gradient norm raises
+    `TrainingError` before the update (the caller names the last checkpoint)."""
+    step, accumulation, model = state.step, state.accumulation, state.model
+    state.schedule.apply(step)
+    t_start = time.perf_counter()
+    wait = 0.0
+    fallbacks = 0
+    micro_losses = []
+    components: dict[str, float] = {}
+    for m in range(accumulation):
+        t_wait = time.perf_counter()
+        batch = next(iterator)
+        wait += time.perf_counter() - t_wait
+        fallbacks += int(batch.get(keys.AUGMENT_FALLBACKS, 0))
+        batch = {
+            k: v.to(env.device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()
+        }
+        generator = torch.Generator(device=env.device).manual_seed(
+            micro_batch_seed(config.seed, state.batches.micro_index(step, m))
         )
-        if validation is None and env.is_main:
-            warnings.warn(
-                "eval_steps is set but the run has no validation episodes (data.val_fraction)", stacklevel=2
-            )
+        sync = (
+            state.wrapped.no_sync()
+            if state.strategy == "ddp" and m < accumulation - 1
+            else contextlib.nullcontext()
+        )
+        with sync:
+            loss, parts = state.wrapped(batch, generator)
+            (loss / accumulation).backward()
+        micro_losses.append(loss.detach().float())
+        for k, v in parts.items():
+            components[k] = components.get(k, 0.0) + float(v.detach()) / accumulation
+    local = torch.stack(micro_losses).mean().reshape(1).to(env.device)
+    mean_loss = float(_all_mean(local, env).item())
+    fallbacks = round(_all_sum(fallbacks, env))
+    grad_norm = torch.nn.utils.clip_grad_norm_(
+        [p for p in model.parameters() if p.requires_grad], config.optim.grad_clip
+    )
+    if state.fsdp and hasattr(grad_norm, "full_tensor"):
+        grad_norm = grad_norm.full_tensor()
+    grad_norm = float(grad_norm)
+    if not (math.isfinite(mean_loss) and math.isfinite(grad_norm)):
+        raise TrainingError(
+            f"non-finite {'loss' if not math.isfinite(mean_loss) else 'gradient norm'} at step "
+            f"{step + 1} (loss {mean_loss}, grad norm {grad_norm}); stopping"
+        )
+    state.optimizer.step()
+    state.optimizer.zero_grad(set_to_none=True)
+    state.step += 1
+    return StepResult(mean_loss, components, grad_norm, wait, time.perf_counter() - t_start, fallbacks)
+
+
+def save_checkpoint(state: RunState, run_dir: Path, keep: int, env: Dist) -> Path:
+    """Write the checkpoint of ``state`` at its step (collective: every rank calls it)."""
+    step = state.step
+    msd, osd = _full_state(state.model, state.optimizer, state.fsdp)
+    tmp = ckpt.temp_dir(run_dir, step)
+    if env.is_main:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+    env.barrier()
+    torch.save(state.rng_state(), tmp / f"rng-rank{env.rank}.pt")
+    if env.is_main:
+        ckpt.save_weights(msd, tmp / WEIGHTS_FILE)
+        torch.save(osd, tmp / ckpt.OPTIMIZER_FILE)
+    env.barrier()
+    if env.is_main:
+        ckpt.finalize(run_dir, step, state.checkpoint_state(env.world_size), keep)
+    env.barrier()
+    return Path(run_dir) / ckpt.CHECKPOINT_DIR / ckpt.checkpoint_name(step)
+
+
+def _step_record(state: RunState, result: StepResult, config: TrainConfig, val_loss: float | None) -> dict:
+    lrs = state.schedule.lrs()
+    return {
+        "step": state.step,
+        "loss": result.loss,
+        **{f"loss_{k}": v for k, v in result.components.items()},
+        "lr_backbone": lrs.get("backbone", 0.0),
+        "lr_action": lrs.get("action", 0.0),
+        "grad_norm": result.grad_norm,
+        "samples_per_s": config.total_batch_size / result.step_time_s,
+        "data_wait_s": result.data_wait_s,
+        "step_time_s": result.step_time_s,
+        "epoch": state.batches.position(state.step - 1)["epoch"],
+        **({"val_loss": val_loss} if val_loss is not None else {}),
+    }
+
+
+def _data_loader(
+    mixture: Any, batches: MicroBatchSchedule, collator: VLACollator, config: TrainConfig, env: Dist
+) -> DataLoader:
+    """The run's loader: ``batches`` drives it, spawned workers decode (see `handvla.data.datasets`)."""
     workers = config.data.num_workers
-    collator = VLACollator(processor)
-    loader = DataLoader(
+    return DataLoader(
         mixture,
         batch_sampler=batches,
         collate_fn=collator,
         num_workers=workers,
         multiprocessing_context="spawn" if workers > 0 else None,
         persistent_workers=False,
-        pin_memory=cuda and workers > 0,
+        pin_memory=env.device.type == "cuda" and workers > 0,
         prefetch_factor=config.data.prefetch_factor if workers > 0 else None,
     )
+
+
+def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) -> TrainResult:
+    """Set up (`_prepare_run`, the model, `RunState`), then `train_step` until ``max_steps`` with
+    logging, validation and checkpoints (`save_checkpoint`), then the final model directory."""
+    setup = _prepare_run(config, data, run_dir, init, resume, overrides, env)
+    config, latest = setup.config, setup.latest
+    model, init_stats = build_model(config, config.model.init, run_dir)
+    setup.statistics = _run_statistics(setup, init_stats, run_dir, env)
+    embodiment = load_embodiment(config.data.embodiment) if setup.robot else None
+    setup.transforms = default_stack(setup.statistics, embodiment)
+    _write_run_files(setup, run_dir, env)
+
+    wrapped, strategy = _configure_model(model, setup, env)
+    processor = model.processor
+    optimizer, schedule, start_step, saved = _optimizer_state(model, setup, strategy, env)
+
+    # data
+    mixture = build_datasets(
+        setup.sources,
+        setup.excluded,
+        setup.statistics,
+        config.data,
+        seed=config.seed,
+        transforms=setup.transforms,
+    )
+    batches = _micro_batches(setup, mixture.sizes, start_step, saved, env)
+    state = RunState(model, wrapped, optimizer, schedule, batches, start_step, strategy, setup.accumulation)
+    validation = None
+    if config.eval_steps > 0:
+        validation = build_validation_set(
+            setup.sources, setup.split, setup.statistics, config.data, config.eval_samples, config.seed
+        )
+        if validation is None and env.is_main:
+            warnings.warn(
+                "eval_steps is set but the run has no validation episodes (data.val_fraction)", stacklevel=2
+            )
+    collator = VLACollator(processor)
+    loader = _data_loader(mixture, batches, collator, config, env)
 
     loggers = Loggers(run_dir, config.loggers, config.to_dict(), env.is_main, start_step)
     losses: list[float] = []
@@ -521,138 +737,58 @@ def _train(config, data, run_dir, init, resume, overrides, progress, env: Dist) 
         unit="step",
     )
     last_saved = ckpt.latest_checkpoint(run_dir)
-
-    def save(step: int) -> Path:
-        nonlocal last_saved
-        msd, osd = _full_state(model, optimizer, fsdp)
-        tmp = ckpt.temp_dir(run_dir, step)
-        if env.is_main:
-            shutil.rmtree(tmp, ignore_errors=True)
-            tmp.mkdir(parents=True)
-        env.barrier()
-        torch.save(ckpt.rng_state(), tmp / f"rng-rank{env.rank}.pt")
-        if env.is_main:
-            ckpt.save_weights(msd, tmp / ckpt.WEIGHTS_FILE)
-            torch.save(osd, tmp / ckpt.OPTIMIZER_FILE)
-        env.barrier()
-        path = ckpt.checkpoint_name(step)
-        if env.is_main:
-            state = {
-                "step": step,
-                "sampler": batches.position(step),
-                "schedule": schedule.state_dict(),
-                "world_size": env.world_size,
-                "accumulation": accumulation,
-            }
-            path = ckpt.finalize(run_dir, step, state, config.keep_checkpoints)
-        env.barrier()
-        last_saved = Path(run_dir) / ckpt.CHECKPOINT_DIR / ckpt.checkpoint_name(step)
-        return Path(path)
-
-    step = start_step
-    fallbacks = 0  # centre-crop fallbacks of the augmentation (all ranks) since the last record
     iterator = iter(loader)
+    fallbacks = 0  # centre-crop fallbacks of the augmentation (all ranks) since the last record
     try:
-        while step < config.max_steps:
-            schedule.apply(step)
-            t_start = time.perf_counter()
-            wait = 0.0
-            step_fallbacks = 0
-            micro_losses = []
-            components: dict[str, float] = {}
-            for m in range(accumulation):
-                t_wait = time.perf_counter()
-                batch = next(iterator)
-                wait += time.perf_counter() - t_wait
-                step_fallbacks += int(batch.get(keys.AUGMENT_FALLBACKS, 0))
-                batch = {
-                    k: v.to(env.device, non_blocking=True) if torch.is_tensor(v) else v
-                    for k, v in batch.items()
-                }
-                generator = torch.Generator(device=env.device).manual_seed(
-                    micro_batch_seed(config.seed, batches.micro_index(step, m))
-                )
-                sync = (
-                    wrapped.no_sync()
-                    if strategy == "ddp" and m < accumulation - 1
-                    else contextlib.nullcontext()
-                )
-                with sync:
-                    loss, parts = wrapped(batch, generator)
-                    (loss / accumulation).backward()
-                micro_losses.append(loss.detach().float())
-                for k, v in parts.items():
-                    components[k] = components.get(k, 0.0) + float(v.detach()) / accumulation
-            local = torch.stack(micro_losses).mean().reshape(1).to(env.device)
-            mean_loss = float(_all_mean(local, env).item())
-            fallbacks += round(_all_sum(step_fallbacks, env))
-            if fsdp:
-                grad_norm = torch.nn.utils.clip_grad_norm_(
-                    [p for p in model.parameters() if p.requires_grad], config.optim.grad_clip
-                )
-                grad_norm = grad_norm.full_tensor() if hasattr(grad_norm, "full_tensor") else grad_norm
-            else:
-                grad_norm = torch.nn.utils.clip_grad_norm_(
-                    [p for p in model.parameters() if p.requires_grad], config.optim.grad_clip
-                )
-            grad_norm = float(grad_norm)
-            if not (math.isfinite(mean_loss) and math.isfinite(grad_norm)):
+        while state.step < config.max_steps:
+            try:
+                result = train_step(state, iterator, config, env)
+            except TrainingError as exc:
                 kept = (
                     f"the last good checkpoint is {last_saved}" if last_saved else "no checkpoint was written"
                 )
-                raise TrainingError(
-                    f"non-finite {'loss' if not math.isfinite(mean_loss) else 'gradient norm'} at step "
-                    f"{step + 1} (loss {mean_loss}, grad norm {grad_norm}); stopping, {kept}"
-                )
-            optimizer.step()
-            optimizer.zero_grad(set_to_none=True)
-            step += 1
-            elapsed = time.perf_counter() - t_start
-            losses.append(mean_loss)
-            lrs = schedule.lrs()
+                raise TrainingError(f"{exc}, {kept}") from None
+            step = state.step
+            fallbacks += result.augment_fallbacks
+            losses.append(result.loss)
             val_loss = None
             if validation is not None and (step % config.eval_steps == 0 or step == config.max_steps):
                 val_loss = validation_loss(
-                    model, validation, collator, micro, config.seed, env.device, env.rank, env.world_size
-                )
+                    model, validation, collator, config.batch_size, config.seed, env.device, env.rank,
+                    env.world_size,
+                )  # fmt: skip
             if env.is_main and (
                 step % config.log_steps == 0 or step == config.max_steps or val_loss is not None
             ):
-                record = {
-                    "step": step,
-                    "loss": mean_loss,
-                    **{f"loss_{k}": v for k, v in components.items()},
-                    "lr_backbone": lrs.get("backbone", 0.0),
-                    "lr_action": lrs.get("action", 0.0),
-                    "grad_norm": grad_norm,
-                    "samples_per_s": config.total_batch_size / elapsed,
-                    "data_wait_s": wait,
-                    keys.AUGMENT_FALLBACKS: fallbacks,
-                    "step_time_s": elapsed,
-                    "epoch": batches.position(step - 1)["epoch"],
-                    **({"val_loss": val_loss} if val_loss is not None else {}),
-                }
+                record = {**_step_record(state, result, config, val_loss), keys.AUGMENT_FALLBACKS: fallbacks}
                 loggers.log(record)
                 fallbacks = 0
                 bar.set_postfix(
-                    loss=f"{mean_loss:.4f}",
+                    loss=f"{result.loss:.4f}",
                     lr_bb=f"{record['lr_backbone']:.1e}",
                     lr_act=f"{record['lr_action']:.1e}",
                     sps=f"{record['samples_per_s']:.1f}",
                 )
             bar.update(1)
             if step % config.save_steps == 0 and step < config.max_steps:
-                save(step)
-        if step > start_step or latest is None:
-            save(step)
+                last_saved = save_checkpoint(state, run_dir, config.keep_checkpoints, env)
+        if state.step > start_step or latest is None:
+            save_checkpoint(state, run_dir, config.keep_checkpoints, env)
         model_dir = None
         # under FSDP, the full state dict gathered on rank 0 (CPU) is written as it is: no second model
-        msd, _ = _full_state(model, None, fsdp)
+        msd, _ = _full_state(model, None, state.fsdp)
         if env.is_main:
-            model_dir = write_model_files(run_dir / MODEL_DIR, model.config, msd, processor, statistics)
+            model_dir = write_model_files(
+                run_dir / MODEL_DIR,
+                model.config,
+                msd,
+                processor,
+                setup.statistics,
+                transforms=setup.transforms,
+            )
         env.barrier()
     finally:
         bar.close()
         loggers.close()
         del iterator
-    return TrainResult(run_dir, model_dir, step, losses)
+    return TrainResult(run_dir, model_dir, state.step, losses)

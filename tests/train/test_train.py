@@ -12,6 +12,7 @@ from official_release import write_official_release
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
+from handvla.actions.embodiments import XHAND
 from handvla.cli import app
 from handvla.data.demo_videos import make_video_dataset
 from handvla.data.synthetic_robot import write_synthetic_tele_episode
@@ -309,6 +310,9 @@ def test_robot_finetune_from_a_pretrained_model(gen_dir, tmp_path):
     stats = model.statistics
     assert stats.kind == "robot" and model.config.loss_type == "robot" and model.config.embodiment == "xhand"
     assert stats.action_mean.shape == (36,) and not np.allclose(stats.action_std[18:], 1.0)
+    # the stack its datasets used, written beside the statistics: the predictor maps through XHand
+    assert model.transforms.embodiment == "xhand" and model.transforms.unified.embodiment == XHAND
+    np.testing.assert_array_equal(model.transforms.normalize.statistics.state_std, stats.state_std)
 
 
 def test_finetune_from_an_official_release_through_the_importer(gen_dir, tmp_path):
