@@ -183,3 +183,24 @@ def test_estimators_by_name_and_importers():
     built = build_estimators(EstimatorSettings(video=Path("v.mp4")))
     assert isinstance(built.hands, HandEstimator) and isinstance(built.poses, CameraPoseEstimator)
     assert isinstance(built.intrinsics, IntrinsicsEstimator)
+
+
+def test_records_transforms_and_run_state(tiny_dir):
+    """issue 18 items 1 and 4: ``Observation`` / ``Sample`` records with their key names in one module,
+    the transform stack written as ``transforms.json`` beside ``statistics.json``, ``RunState`` and
+    ``train_step``."""
+    import dataclasses
+
+    from handvla.data import keys
+    from handvla.data.records import Observation, Sample
+    from handvla.data.transforms import TransformStack
+    from handvla.train.trainer import RunState, train_step
+
+    assert {f.name for f in dataclasses.fields(Sample)} >= {f.name for f in dataclasses.fields(Observation)}
+    assert (keys.RAW_ACTIONS, keys.RAW_ACTION_MASK, keys.STATE, keys.STATE_MASK, keys.FOV) == (
+        "action_list", "action_mask", "current_state", "current_state_mask", "fov"
+    )  # fmt: skip
+    assert (tiny_dir / "transforms.json").is_file() and (tiny_dir / "statistics.json").is_file()
+    assert TransformStack.load(tiny_dir).embodiment == "human"
+    assert {"model", "optimizer", "batches", "step"} <= {f.name for f in dataclasses.fields(RunState)}
+    assert callable(train_step)

@@ -37,16 +37,6 @@ class Observation:
     action_mask: np.ndarray | None = None
     embodiment: str = HUMAN
 
-    def to_json(self) -> dict[str, Any]:
-        """The raw labels as JSON-ready lists (no image)."""
-        out: dict[str, Any] = {keys.INSTRUCTION: self.instruction}
-        if self.action_mask is not None:
-            out[keys.RAW_ACTION_MASK] = np.asarray(self.action_mask).tolist()
-        out[keys.STATE] = np.asarray(self.current_state).tolist()
-        out[keys.STATE_MASK] = np.asarray(self.current_state_mask).tolist()
-        out[keys.FOV] = np.asarray(self.fov).astype(float).tolist()
-        return out
-
 
 @dataclass(kw_only=True)
 class Sample(Observation):
@@ -58,19 +48,6 @@ class Sample(Observation):
     action_list: np.ndarray
     action_mask: np.ndarray
     augment_fallback: bool = False
-
-    def observation(self) -> Observation:
-        """The observation part (what a deployed model would be given)."""
-        return Observation(
-            instruction=self.instruction,
-            current_state=self.current_state,
-            current_state_mask=self.current_state_mask,
-            fov=self.fov,
-            image=self.image,
-            intrinsics=self.intrinsics,
-            action_mask=self.action_mask,
-            embodiment=self.embodiment,
-        )
 
     def to_json(self) -> dict[str, Any]:
         """The raw labels as JSON-ready lists (no image), keys in the order of the sample command."""

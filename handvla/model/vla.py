@@ -35,6 +35,7 @@ from transformers.initialization import no_init_weights
 from handvla.actions.instruction import parse_instruction
 from handvla.actions.layout import CHUNK, UNIFIED_ACTION_DIM, UNIFIED_STATE_DIM
 from handvla.actions.normalization import Statistics
+from handvla.data import keys
 from handvla.data.transforms import TransformStack, resize_short_side
 from handvla.model.action_expert import ActionExpert, ActionExpertConfig
 from handvla.model.action_query import ActionQuery
@@ -216,15 +217,15 @@ class VLA(nn.Module):
     ) -> tuple[Tensor, dict]:
         """Training loss of a collated batch: one VLM pass, ``repeated_diffusion_steps`` DiT copies."""
         cognition = self.cognition(
-            batch["pixel_values"], batch["input_ids"], batch["attention_mask"], batch["fov"]
+            batch[keys.PIXEL_VALUES], batch[keys.INPUT_IDS], batch[keys.ATTENTION_MASK], batch[keys.FOV]
         )
         cognition = cognition.to(next(self.action_expert.parameters()).dtype)
         return self.action_expert.loss(
             cognition,
-            batch["actions"],
-            batch["action_masks"],
-            batch["current_state"],
-            batch["current_state_mask"],
+            batch[keys.ACTIONS],
+            batch[keys.ACTION_MASKS],
+            batch[keys.STATE],
+            batch[keys.STATE_MASK],
             components=self.config.loss_type,
             repeats=self.config.repeated_diffusion_steps,
             generator=generator,
@@ -300,7 +301,7 @@ class VLA(nn.Module):
         inputs = self.encode_observation(query.image, query.instruction)
         fov_t = torch.as_tensor(query.fov, device=self.device)[None]
         cognition = self.cognition(
-            inputs["pixel_values"], inputs["input_ids"], inputs["attention_mask"], fov_t
+            inputs[keys.PIXEL_VALUES], inputs[keys.INPUT_IDS], inputs[keys.ATTENTION_MASK], fov_t
         )
         if not bool(torch.isfinite(cognition).all()):
             from handvla.model.devices import DeviceError

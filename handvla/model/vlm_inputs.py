@@ -18,6 +18,8 @@ from PIL import Image
 from torch import Tensor
 from transformers import PaliGemmaProcessor
 
+from handvla.data import keys
+
 IMAGE_PROMPT = "<image>"
 
 
@@ -43,7 +45,7 @@ def process_sample(
     if isinstance(image, np.ndarray):
         image = Image.fromarray(np.ascontiguousarray(image))
     out = processor(images=image, text=vlm_prompt(instruction), return_tensors="pt")
-    return {"input_ids": out["input_ids"][0].to(torch.long), "pixel_values": out["pixel_values"][0]}
+    return {keys.INPUT_IDS: out["input_ids"][0].to(torch.long), keys.PIXEL_VALUES: out["pixel_values"][0]}
 
 
 def collate_vlm(
@@ -59,11 +61,15 @@ def collate_vlm(
     Returns:
         ``{"input_ids": [B, L] long, "attention_mask": [B, L] bool, "pixel_values": [B, 3, S, S]}``.
     """
-    ids = [torch.as_tensor(s["input_ids"], dtype=torch.long).reshape(-1) for s in samples]
+    ids = [torch.as_tensor(s[keys.INPUT_IDS], dtype=torch.long).reshape(-1) for s in samples]
     if max_length is not None:
         ids = [x[:max_length] for x in ids]
     input_ids = torch.nn.utils.rnn.pad_sequence(ids, batch_first=True, padding_value=pad_token_id)
     pixels = torch.stack(
-        [torch.as_tensor(s["pixel_values"]).reshape(-1, *s["pixel_values"].shape[-2:]) for s in samples]
+        [torch.as_tensor(s[keys.PIXEL_VALUES]).reshape(-1, *s[keys.PIXEL_VALUES].shape[-2:]) for s in samples]
     )
-    return {"input_ids": input_ids, "attention_mask": input_ids.ne(pad_token_id), "pixel_values": pixels}
+    return {
+        keys.INPUT_IDS: input_ids,
+        keys.ATTENTION_MASK: input_ids.ne(pad_token_id),
+        keys.PIXEL_VALUES: pixels,
+    }
