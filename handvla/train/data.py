@@ -333,7 +333,9 @@ def build_datasets(
             ids = [e for e in src.episode_ids if e not in val]
             if not ids:
                 raise DataError(f"{src.root}: no training episodes left after the validation split")
-            ds = LeRobotFrameDataset(src.lerobot, ids, statistics, load_images=load_images, name=src.name)
+            ds = LeRobotFrameDataset(
+                src.lerobot, ids, statistics, load_images=load_images, name=src.name, transforms=transforms
+            )
         elif src.kind == "robot":
             files = _robot_train_files(src, val)
             if not files:
