@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from handvla.actions.layout import SIDES
 from handvla.labeling.motion_clips import ClipSpan
 from handvla.perception.camera_motion import klt_rotations
 from handvla.perception.colmap_poses import SfMError
@@ -33,7 +34,6 @@ if TYPE_CHECKING:
     from handvla.labeling.motion import MotionOptions
     from handvla.perception.estimators import Estimators
 
-SIDES = ("left", "right")
 Lap = Callable[[str], None]  # adds the time since the previous lap to the named stage
 
 
