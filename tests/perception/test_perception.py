@@ -211,3 +211,15 @@ def test_model_assembly(tmp_path, monkeypatch):
     assert hand_landmarker_model(download=False) == tmp_path / "cache" / "hand_landmarker.task"
     with pytest.raises(HandModelError, match="nope"):
         hand_landmarker_model(tmp_path / "nope.task")
+
+
+def test_lift_of_the_mirrored_keypoints_is_the_mirrored_left_hand():
+    """The finger fit of a left hand is the right hand's mirrored: the same lift of the mirror image."""
+    joints, _ = _synthetic_hand(6)
+    uv, z = _observe(joints)
+    valid = np.ones(len(joints), bool)
+    world = joints - joints.mean(1, keepdims=True)
+    right = lift_track(uv, z, world, valid, K, hand_scale=1.0, sigma=0, side="right")
+    mirrored_uv = np.stack([2 * K[0, 2] - uv[..., 0], uv[..., 1]], -1)
+    left = lift_track(mirrored_uv, z, world * [-1, 1, 1], valid, K, hand_scale=1.0, sigma=0, side="left")
+    np.testing.assert_allclose(left, right * [-1, 1, 1], atol=1e-6)
