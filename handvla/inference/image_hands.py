@@ -5,7 +5,7 @@ For an image ``{stem}.{ext}`` `label_hand_image` writes into the output director
 * ``{stem}.json``: ``{"image": file name, "width": W, "height": H, "K": 3x3, "hands": [...]}`` with one
   entry per hand found (`handvla.perception.single_image.estimate_hands`, two of one side included, best
   score first): ``side`` ("left" / "right"), ``score``, ``keypoints_2d`` 21x2 pixels (OpenPose order),
-  ``joints_cam`` 21x3 metres (OpenCV camera frame; on the keypoints' rays through ``K``),
+  ``joints_cam`` 21x3 metres (OpenCV camera frame; the kinematic hand fitted to the keypoints through ``K``),
   ``global_orient`` 3x3 and ``hand_pose`` 15x3x3 in VITRA's stored convention (a left hand's root is
   the mirror conjugate ``M R M`` of the right-model rotation, its finger pose the right model's, as
   in the official state files);
