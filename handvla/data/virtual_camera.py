@@ -13,6 +13,7 @@ source camera is ``R_final @ x`` in the virtual camera.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -83,7 +84,7 @@ def _h_from_v(fov_v: float, aspect: float) -> float:
 def _rotation_to_axis(direction: np.ndarray) -> np.ndarray:
     """The smallest rotation taking ``direction`` onto +z."""
     d = direction / np.linalg.norm(direction)
-    axis = np.cross(d, [0.0, 0.0, 1.0])
+    axis = np.array([d[1], -d[0], 0.0])  # d × +z, written out (np.cross costs more than the rest)
     s = np.linalg.norm(axis)
     if s < 1e-12:
         return np.eye(3)
@@ -96,33 +97,57 @@ def _target_normalized_K(fov_x: float, aspect: float) -> np.ndarray:
     return np.array([[fx, 0.0, 0.5], [0.0, fy, 0.5], [0.0, 0.0, 1.0]])
 
 
-def _to_source(points_target: np.ndarray, K_t: np.ndarray, R: np.ndarray, K_s: np.ndarray) -> np.ndarray:
-    rays = np.concatenate([points_target, np.ones((len(points_target), 1))], axis=1) @ np.linalg.inv(K_t).T
-    return project(rays @ R, K_s)  # R.T @ ray for each ray
-
-
-def _to_target(points_source: np.ndarray, K_s: np.ndarray, R: np.ndarray, K_t: np.ndarray) -> np.ndarray:
-    rays = np.concatenate([points_source, np.ones((len(points_source), 1))], axis=1) @ np.linalg.inv(K_s).T
-    return project(rays @ R.T, K_t, min_depth=1e-6)
-
-
-_CORNERS = np.array(
+# Target-image points (normalised) whose rays must land in the source image: corners and edge midpoints.
+_VIEW_POINTS = np.array(
     [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [0.5, 0.0], [0.5, 1.0], [0.0, 0.5], [1.0, 0.5]]
 )
+_VIEW_TOLERANCE = 1e-9  # normalised source coordinates: a view edge on the image edge is inside
+_MIN_BOX_DEPTH = 1e-6  # box rays are at unit source depth; those behind the virtual camera land far outside
 
 
-def _view_inside(K_t: np.ndarray, R: np.ndarray, K_s: np.ndarray) -> bool:
-    src = _to_source(_CORNERS, K_t, R, K_s)
-    return bool(np.all((src >= -1e-9) & (src <= 1.0 + 1e-9)))
+def _homogeneous(points: np.ndarray) -> np.ndarray:
+    return np.concatenate([points, np.ones((len(points), 1))], axis=1)
 
 
-def _box_overlap(box: np.ndarray, K_s: np.ndarray, R: np.ndarray, K_t: np.ndarray) -> float:
-    corners = np.array([[box[0], box[1]], [box[2], box[1]], [box[0], box[3]], [box[2], box[3]]])
-    uv = _to_target(corners, K_s, R, K_t)
-    lo, hi = uv.min(axis=0), uv.max(axis=0)
-    area = np.prod(np.maximum(hi - lo, 1e-12))
-    inside = np.prod(np.maximum(np.minimum(hi, 1.0) - np.maximum(lo, 0.0), 0.0))
-    return float(inside / area)
+# The search below evaluates these checks ~60 times per draw on 8 or 4 rays: they take plain floats
+# (nested lists, ``cos_roll`` / ``sin_roll`` of the in-plane roll about +z) because the per-call cost
+# of numpy on such tiny arrays would dominate the draw.
+
+
+def _view_inside(rays: list, cos_roll: float, sin_roll: float, R: list, K_s: list) -> bool:
+    """Whether every target-camera ray ``(x, y, z)`` of ``rays``, rolled by ``Rz`` and taken to the
+    source camera by ``(Rz @ R).T`` (``R`` ``3 x 3`` source -> unrolled virtual), projects through
+    the first two rows ``K_s`` of the normalised source intrinsics into ``[0, 1]²``."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    (k00, k01, k02), (k10, k11, k12) = K_s
+    lo, hi = -_VIEW_TOLERANCE, 1.0 + _VIEW_TOLERANCE
+    for x, y, z in rays:
+        x, y = cos_roll * x + sin_roll * y, cos_roll * y - sin_roll * x  # Rz.T @ ray
+        depth = x * r02 + y * r12 + z * r22
+        if depth == 0.0:  # a ray parallel to the source image plane projects to infinity
+            return False
+        px, py = (x * r00 + y * r10 + z * r20) / depth, (x * r01 + y * r11 + z * r21) / depth
+        if not (lo <= k00 * px + k01 * py + k02 <= hi and lo <= k10 * px + k11 * py + k12 <= hi):
+            return False
+    return True
+
+
+def _box_overlap(rays: list, cos_roll: float, sin_roll: float, K_t: list) -> float:
+    """Fraction of the axis-aligned box of the projected ``rays`` (4 corners of a source box in the
+    unrolled virtual camera, ``(x, y, z)`` with z already clipped at `_MIN_BOX_DEPTH`) that lies in
+    the target image ``[0, 1]²`` after the roll; ``K_t`` its first two rows (no skew). NaN when a
+    projection is NaN (then no roll passes)."""
+    (fx, _, cx), (_, fy, cy) = K_t
+    us, vs = [], []
+    for x, y, z in rays:
+        us.append(fx * ((cos_roll * x - sin_roll * y) / z) + cx)
+        vs.append(fy * ((sin_roll * x + cos_roll * y) / z) + cy)
+    if any(u != u for u in us) or any(v != v for v in vs):  # NaN: Python's min/max would skip it
+        return float("nan")
+    u0, u1, v0, v1 = min(us), max(us), min(vs), max(vs)
+    area = max(u1 - u0, 1e-12) * max(v1 - v0, 1e-12)
+    inside = max(min(u1, 1.0) - max(u0, 0.0), 0.0) * max(min(v1, 1.0) - max(v0, 0.0), 0.0)
+    return inside / area
 
 
 def _largest(ok, limit: float, iterations: int = 20) -> float:
@@ -180,7 +205,8 @@ def sample_virtual_camera(
     lower = max(lo_deg, min(rel_lo * fov_sx, _h_from_v(rel_lo * fov_sy, aspect)))
     upper = min(hi_deg, rel_hi * fov_sx, _h_from_v(rel_hi * fov_sy, aspect))
 
-    box = _enlarge(trajectory_box(trajectory_cam, K_s), config.margin_ratio)
+    plain_box = trajectory_box(trajectory_cam, K_s)
+    box = _enlarge(plain_box, config.margin_ratio)
     box_h = _angles(box[[0, 2]], fx, cx)
     box_v = _angles(box[[1, 3]], fy, cy)
     needed = max(box_h[1] - box_h[0], _h_from_v(box_v[1] - box_v[0], aspect))
@@ -194,20 +220,34 @@ def sample_virtual_camera(
             sample_centre(fov_sy, fov_y, fy, cy, box[[1, 3]], rng),
         ]
     )
-    R_trans = _rotation_to_axis(np.linalg.inv(K_s) @ np.array([centre[0], centre[1], 1.0]))
+    K_s_inv = np.linalg.inv(K_s)
+    R_trans = _rotation_to_axis(K_s_inv @ np.array([centre[0], centre[1], 1.0]))
+    R_rows, K_s_rows = R_trans.tolist(), K_s[:2].tolist()
 
-    def fits(s: float) -> bool:
-        return _view_inside(_target_normalized_K(2 * np.arctan(s * np.tan(fov_x / 2)), aspect), R_trans, K_s)
+    tan_half = float(np.tan(fov_x / 2.0))
+    offsets = (_VIEW_POINTS - 0.5).tolist()
+
+    def fits(s: float) -> bool:  # the view of FoV 2 atan(s tan(fov_x / 2)) sees only the source image
+        half = math.tan(math.atan(s * tan_half))  # tan of the scaled half FoV (as `_target_normalized_K`)
+        inv_fx, inv_fy = 2.0 * half, 2.0 * math.tan(math.atan(half / aspect))
+        return _view_inside([(u * inv_fx, v * inv_fy, 1.0) for u, v in offsets], 1.0, 0.0, R_rows, K_s_rows)
 
     scale = _largest(fits, 1.0)
     fov_x = 2.0 * np.arctan(max(scale, 1e-3) * np.tan(fov_x / 2.0))
     K_t = _target_normalized_K(fov_x, aspect)
 
-    plain_box = trajectory_box(trajectory_cam, K_s)
+    view_rays = (_homogeneous(_VIEW_POINTS) @ np.linalg.inv(K_t).T).tolist()
+    box_corners = plain_box[[0, 1, 2, 1, 0, 3, 2, 3]].reshape(4, 2)
+    box_rays = _homogeneous(box_corners) @ K_s_inv.T @ R_trans.T  # unrolled virtual camera
+    box_rays[:, 2] = np.maximum(box_rays[:, 2], _MIN_BOX_DEPTH)
+    box_rays, K_t_rows = box_rays.tolist(), K_t[:2].tolist()
 
     def roll_ok(angle: float) -> bool:
-        R = axis_angle_to_matrix(np.array([0.0, 0.0, angle])) @ R_trans
-        return _view_inside(K_t, R, K_s) and _box_overlap(plain_box, K_s, R, K_t) >= config.min_overlap
+        c, s = math.cos(angle), math.sin(angle)
+        return (
+            _view_inside(view_rays, c, s, R_rows, K_s_rows)
+            and _box_overlap(box_rays, c, s, K_t_rows) >= config.min_overlap
+        )
 
     limit = np.deg2rad(config.inplane_max_deg)
     if roll_ok(0.0):
