@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from handvla.geometry import MIRROR_X, axis_angle_to_matrix, project
+from handvla.geometry import MIRROR_X, project
 
 PALM_JOINTS = (0, 2, 5, 9, 13, 17)  # OpenPose order: wrist, thumb MCP, index/middle/ring/pinky MCP
 
@@ -81,6 +81,28 @@ def _h_from_v(fov_v: float, aspect: float) -> float:
     return 2.0 * np.arctan(aspect * np.tan(fov_v / 2.0))
 
 
+def _axis_angle_matrix(x: float, y: float, z: float) -> np.ndarray:
+    """`axis_angle_to_matrix` of one rotation vector ``(x, y, z)`` (radians) on plain floats: its unit
+    quaternion (half-angle sine over the angle, a series below 1e-3 rad) and that quaternion's
+    matrix, without the per-call cost of SciPy (two calls per draw)."""
+    angle = math.sqrt(x * x + y * y + z * z)
+    if angle <= 1e-3:
+        a2 = angle * angle
+        scale = 0.5 - a2 / 48 + a2 * a2 / 3840
+    else:
+        scale = math.sin(angle / 2) / angle
+    qx, qy, qz, w = scale * x, scale * y, scale * z, math.cos(angle / 2)
+    x2, y2, z2, w2 = qx * qx, qy * qy, qz * qz, w * w
+    xy, zw, xz, yw, yz, xw = qx * qy, qz * w, qx * qz, qy * w, qy * qz, qx * w
+    return np.array(
+        [
+            [x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)],
+            [2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)],
+            [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2],
+        ]
+    )
+
+
 def _rotation_to_axis(direction: np.ndarray) -> np.ndarray:
     """The smallest rotation taking ``direction`` onto +z."""
     d = direction / np.linalg.norm(direction)
@@ -88,7 +110,7 @@ def _rotation_to_axis(direction: np.ndarray) -> np.ndarray:
     s = np.linalg.norm(axis)
     if s < 1e-12:
         return np.eye(3)
-    return axis_angle_to_matrix(axis / s * np.arctan2(s, d[2]))
+    return _axis_angle_matrix(*(axis / s * np.arctan2(s, d[2])).tolist())
 
 
 def _target_normalized_K(fov_x: float, aspect: float) -> np.ndarray:
@@ -138,15 +160,18 @@ def _box_overlap(rays: list, cos_roll: float, sin_roll: float, K_t: list) -> flo
     the target image ``[0, 1]²`` after the roll; ``K_t`` its first two rows (no skew). NaN when a
     projection is NaN (then no roll passes)."""
     (fx, _, cx), (_, fy, cy) = K_t
-    us, vs = [], []
-    for x, y, z in rays:
-        us.append(fx * ((cos_roll * x - sin_roll * y) / z) + cx)
-        vs.append(fy * ((sin_roll * x + cos_roll * y) / z) + cy)
-    if any(u != u for u in us) or any(v != v for v in vs):  # NaN: Python's min/max would skip it
-        return float("nan")
-    u0, u1, v0, v1 = min(us), max(us), min(vs), max(vs)
-    area = max(u1 - u0, 1e-12) * max(v1 - v0, 1e-12)
-    inside = max(min(u1, 1.0) - max(u0, 0.0), 0.0) * max(min(v1, 1.0) - max(v0, 0.0), 0.0)
+    (x0, y0, z0), (x1, y1, z1), (x2, y2, z2), (x3, y3, z3) = rays
+    c, s = cos_roll, sin_roll
+    u0, u1 = fx * ((c * x0 - s * y0) / z0) + cx, fx * ((c * x1 - s * y1) / z1) + cx
+    u2, u3 = fx * ((c * x2 - s * y2) / z2) + cx, fx * ((c * x3 - s * y3) / z3) + cx
+    v0, v1 = fy * ((s * x0 + c * y0) / z0) + cy, fy * ((s * x1 + c * y1) / z1) + cy
+    v2, v3 = fy * ((s * x2 + c * y2) / z2) + cy, fy * ((s * x3 + c * y3) / z3) + cy
+    if u0 != u0 or u1 != u1 or u2 != u2 or u3 != u3 or v0 != v0 or v1 != v1 or v2 != v2 or v3 != v3:
+        return math.nan  # NaN: Python's min / max would skip it
+    lo_u, hi_u = min(u0, u1, u2, u3), max(u0, u1, u2, u3)
+    lo_v, hi_v = min(v0, v1, v2, v3), max(v0, v1, v2, v3)
+    area = max(hi_u - lo_u, 1e-12) * max(hi_v - lo_v, 1e-12)
+    inside = max(min(hi_u, 1.0) - max(lo_u, 0.0), 0.0) * max(min(hi_v, 1.0) - max(lo_v, 0.0), 0.0)
     return inside / area
 
 
@@ -254,7 +279,7 @@ def sample_virtual_camera(
         roll = float(rng.uniform(-_largest(lambda a: roll_ok(-a), limit), _largest(roll_ok, limit)))
     else:
         roll = 0.0
-    R = axis_angle_to_matrix(np.array([0.0, 0.0, roll])) @ R_trans
+    R = _axis_angle_matrix(0.0, 0.0, roll) @ R_trans
 
     flipped = bool(rng.uniform() < config.flip_prob)
     if flipped:
