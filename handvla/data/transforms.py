@@ -11,8 +11,11 @@ serving cannot drift apart. Steps, in order:
   state 122 -> 212 with β dropped, actions 102 -> 192 (`handvla.actions.unified`); a robot hand
   (XHand or a file-described hand, `handvla.actions.embodiments`): its joints onto the human hand
   dims with whole-hand masks. Inverse: the first 102 predicted dims back to the embodiment's layout.
-* `ResizeImage`: the short side to 224 px keeping the aspect (Lanczos, the official inference
-  resize); an image whose short side is already 224 (an augmented training frame) is unchanged.
+* `ResizeImage`: a deployed observation's short side to 224 px keeping the aspect (Lanczos, the
+  official inference resize). A training `Sample` passes as it is, as in the official training, which
+  gives the processor the augmented frame (already 224 px high) or, without augmentation, the frame as
+  decoded; an image whose short side is 224 comes through the resize pixel for pixel, so on such
+  images both paths give the model the same inputs.
 
 Normalisation runs in float64 before the padding, so masked entries are exactly 0; the model inputs
 are cast to float32 last. ``transforms.json``::
@@ -167,13 +170,17 @@ class ToUnified:
 
 @dataclass(frozen=True)
 class ResizeImage:
-    """The image's short side to ``short_side`` px, aspect kept (`resize_short_side`)."""
+    """A deployed observation's short side to ``short_side`` px, aspect kept (`resize_short_side`);
+    training records (a `Sample`, or model inputs carrying actions) pass unchanged (module docstring)."""
 
     short_side: int = IMAGE_SHORT_SIDE
     type: ClassVar[str] = "resize_image"
 
     def __call__(self, record: Record) -> Record:
-        if record.image is None:
+        training = isinstance(record, Sample) or (
+            isinstance(record, ModelInputs) and record.actions is not None
+        )
+        if record.image is None or training:
             return record
         image = record.image
         pil = image if isinstance(image, Image.Image) else Image.fromarray(np.ascontiguousarray(image))

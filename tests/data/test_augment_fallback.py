@@ -35,8 +35,8 @@ def test_failed_cameras_fall_back_in_workers_and_are_counted(tmp_path):
         counts[name] = [batch[keys.AUGMENT_FALLBACKS] for batch in loader]
         item = ds[0]
         assert item[keys.AUGMENT_FALLBACK] == (name == "broken")
-        if name == "broken":  # the centre crop: a square image, resized to 224
-            assert item[keys.IMAGE].shape == (224, 224, 3)
+        if name == "broken":  # the centre crop: the square of the short side (the processor resizes it)
+            assert item[keys.IMAGE].shape == (48, 48, 3)
     sizes = [min(4, len(source) - i) for i in range(0, len(source), 4)]
     assert counts["broken"] == sizes
     assert counts["official"] == [0] * len(sizes)

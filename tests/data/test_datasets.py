@@ -92,7 +92,7 @@ def test_official_example_item(tmp_path, example_episode_path):
     ds = HumanFrameDataset(source, _stats(source))
     item = ds[0]
     assert ds.raw(0).image.shape == (368, 480, 3)  # the decoded frame
-    assert item["image"].shape == (224, 292, 3)  # short side 224, aspect kept, as at inference
+    assert item["image"].shape == (368, 480, 3)  # without augmentation as decoded, as the official trains
     np.testing.assert_allclose(item["fov"], [1.66532, 1.37897], atol=1e-4)
     episode = read_episode(example_episode_path)
     assert episode.num_frames == 25

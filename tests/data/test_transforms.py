@@ -89,13 +89,21 @@ def test_xhand_stack_maps_and_inverts_joints():
         stack(Observation(**{**obs.__dict__, "embodiment": "human"}))
 
 
+def _observation(rng, image):
+    sample = _human_sample(rng, image)
+    return Observation(**{f: getattr(sample, f) for f in Observation.__dataclass_fields__})
+
+
 def test_resize_keeps_a_224_short_side_and_resizes_others():
+    """Deployed observations get the official inference resize (a 224 short side comes through pixel
+    for pixel); training samples reach the processor as they are, as in the official training."""
     rng = np.random.default_rng(3)
     small = rng.integers(0, 256, (96, 128, 3), dtype=np.uint8)
     ready = rng.integers(0, 256, (224, 300, 3), dtype=np.uint8)
     stack = default_stack(_stats(122, 102))
-    assert stack(_human_sample(rng, small)).image.shape == (224, 299, 3)
-    np.testing.assert_array_equal(stack(_human_sample(rng, ready)).image, ready)
+    assert stack(_observation(rng, small)).image.shape == (224, 299, 3)
+    np.testing.assert_array_equal(stack(_observation(rng, ready)).image, ready)
+    np.testing.assert_array_equal(stack(_human_sample(rng, small)).image, small)
 
 
 def test_stack_round_trips_through_transforms_json(tmp_path):

@@ -1,8 +1,14 @@
 """One raw observation through the training dataset and through the predictor gives bit-identical model
 inputs (the transform stack of `handvla.data.transforms` is the only code between a raw record and the
 model on both paths), for the human and the XHand embodiment; a model directory written before
-``transforms.json`` existed still loads and predicts the same chunks."""
+``transforms.json`` existed still loads and predicts the same chunks.
 
+The frames here have the official 224 px short side (what augmentation makes), where the inference
+resize is the identity: the one deliberate difference between the paths, as in the official code, is
+that a deployed image of another size is resized to it while a training frame reaches the processor
+as decoded (`test_training_frames_keep_their_size_deployed_images_are_resized`)."""
+
+import dataclasses
 import shutil
 
 import numpy as np
@@ -23,6 +29,8 @@ from handvla.file_names import STATISTICS_FILE, TRANSFORMS_FILE
 from handvla.inference.predictor import Predictor
 from handvla.model.vla import VLA
 from handvla.video.writer import write_video
+
+SIZE = (224, 298)  # (height, width) of the generated frames: the official 224 px short side
 
 
 def _random_statistics(state_dim, action_dim, seed):
@@ -51,10 +59,12 @@ def _textured_frames(n, shape, seed):
 
 
 def _human_source(root):
-    dataset = DatasetDir.create(root, DatasetInfo(name="gen", videos=VideoSource("videos", "{video_name}.mp4")))
+    dataset = DatasetDir.create(
+        root, DatasetInfo(name="gen", videos=VideoSource("videos", "{video_name}.mp4"))
+    )
     (root / "videos").mkdir()
-    episode = make_synthetic_episode(12, seed=3, image_size=(96, 128)).replace(video_name="vid0")
-    frames = _textured_frames(int(episode.video_decode_frame.max()) + 1, (96, 128), 0)
+    episode = make_synthetic_episode(12, seed=3, image_size=SIZE).replace(video_name="vid0")
+    frames = _textured_frames(int(episode.video_decode_frame.max()) + 1, SIZE, 0)
     write_video(root / "videos" / "vid0.mp4", frames, fps=10)
     dataset.write_episode(episode, 0)
     build_frame_index(root)
@@ -100,7 +110,7 @@ def test_xhand_dataset_and_predictor_give_identical_model_inputs(tmp_path, tiny_
     assert predictor.transforms["robot"].embodiment == "xhand" and "human" not in predictor.transforms
     episode = tmp_path / "ep.h5"
     write_synthetic_tele_episode(episode, T=24, has_left=True)
-    write_video(episode.with_suffix(".mp4"), _textured_frames(24, (120, 160), 1), fps=30)
+    write_video(episode.with_suffix(".mp4"), _textured_frames(24, SIZE, 1), fps=30)
     ds = RobotFrameDataset([episode], Statistics.load(directory / STATISTICS_FILE), XHAND)
     for index in (0, 19, len(ds) - 1):  # frame 20 is masked: windows that reach it lose steps
         raw = ds.raw(index)
@@ -109,6 +119,21 @@ def test_xhand_dataset_and_predictor_give_identical_model_inputs(tmp_path, tiny_
             raw.image, raw.instruction, raw.current_state, raw.current_state_mask, raw.action_mask, raw.fov
         )
         _assert_same_model_inputs(predictor.model, ds[index], prepared)
+
+
+def test_training_frames_keep_their_size_deployed_images_are_resized(tmp_path, tiny_model_dir):
+    directory = _model_dir(tiny_model_dir, tmp_path / "model", _random_statistics(122, 102, 1))
+    predictor = Predictor.from_pretrained(directory, num_ddim_steps=2)
+    source = _human_source(tmp_path / "data")
+    ds = HumanFrameDataset(source, Statistics.load(directory / STATISTICS_FILE), None, seed=5)
+    raw = ds.raw(0)
+    image = np.ascontiguousarray(raw.image[:, :200])  # a 224 x 200 frame: short side 200
+    item = ds.transforms(dataclasses.replace(raw, image=image)).item(source.name)
+    np.testing.assert_array_equal(item["image"], image)
+    prepared = predictor.prepare_human(
+        image, raw.instruction, raw.current_state, raw.current_state_mask, raw.action_mask, raw.fov
+    )
+    assert np.asarray(prepared.query.image).shape == (251, 224, 3)  # 224 x 224/200, rounded
 
 
 def test_a_model_directory_without_transforms_loads_and_predicts_the_same(tmp_path, tiny_model_dir):
