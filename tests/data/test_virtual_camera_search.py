@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from handvla.data.virtual_camera import (
+    _axis_angle_matrix,
     _box_overlap,
     _target_normalized_K,
     _view_inside,
@@ -63,6 +64,16 @@ def test_the_float_checks_agree_with_numpy_on_random_views():
         overlap = _box_overlap(box_rays.tolist(), c, s, K_t[:2].tolist())
         assert overlap == pytest.approx(_reference_overlap(box, K_s, R, K_t), abs=1e-12)
     assert outcomes == {True, False}
+
+
+def test_the_float_rotation_equals_axis_angle_to_matrix():
+    rng = np.random.default_rng(1)
+    small = rng.normal(0.0, 1e-4, (50, 3))  # below 1e-3 rad the quaternion takes its series
+    vectors = np.concatenate([rng.normal(0.0, 0.5, (200, 3)), small, np.zeros((1, 3))])
+    vectors[::3, :2] = 0.0  # pure rolls, as the search draws them
+    for v in vectors:
+        expected = axis_angle_to_matrix(v)
+        np.testing.assert_allclose(_axis_angle_matrix(*v.tolist()), expected, rtol=0, atol=1e-15)
 
 
 def _trajectory(seed: int, spread: float) -> np.ndarray:
