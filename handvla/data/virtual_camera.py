@@ -104,13 +104,16 @@ def _axis_angle_matrix(x: float, y: float, z: float) -> np.ndarray:
 
 
 def _rotation_to_axis(direction: np.ndarray) -> np.ndarray:
-    """The smallest rotation taking ``direction`` onto +z."""
-    d = direction / np.linalg.norm(direction)
-    axis = np.array([d[1], -d[0], 0.0])  # d × +z, written out (np.cross costs more than the rest)
-    s = np.linalg.norm(axis)
+    """The smallest rotation taking ``direction`` ``(3,)`` onto +z (plain floats: once per draw, where
+    numpy's per-call cost would exceed the arithmetic)."""
+    x, y, z = direction.tolist()
+    norm = math.sqrt(x * x + y * y + z * z) or math.nan  # a zero direction has no rotation: NaN
+    dx, dy, dz = x / norm, y / norm, z / norm
+    s = math.sqrt(dy * dy + dx * dx + 0.0)  # |d × +z|, d × +z = (dy, -dx, 0)
     if s < 1e-12:
         return np.eye(3)
-    return _axis_angle_matrix(*(axis / s * np.arctan2(s, d[2])).tolist())
+    angle = math.atan2(s, dz)
+    return _axis_angle_matrix(dy / s * angle, -dx / s * angle, 0.0 / s * angle)
 
 
 def _target_normalized_K(fov_x: float, aspect: float) -> np.ndarray:
@@ -261,7 +264,8 @@ def sample_virtual_camera(
     fov_x = 2.0 * np.arctan(max(scale, 1e-3) * np.tan(fov_x / 2.0))
     K_t = _target_normalized_K(fov_x, aspect)
 
-    view_rays = (_homogeneous(_VIEW_POINTS) @ np.linalg.inv(K_t).T).tolist()
+    fx_t, fy_t = float(K_t[0, 0]), float(K_t[1, 1])
+    view_rays = [(u / fx_t, v / fy_t, 1.0) for u, v in offsets]  # K_t⁻¹ (u, v, 1), K_t centred
     box_corners = plain_box[[0, 1, 2, 1, 0, 3, 2, 3]].reshape(4, 2)
     box_rays = _homogeneous(box_corners) @ K_s_inv.T @ R_trans.T  # unrolled virtual camera
     box_rays[:, 2] = np.maximum(box_rays[:, 2], _MIN_BOX_DEPTH)
