@@ -144,7 +144,9 @@ def write_model_files(
             try:  # what a later load reads: the steps against the statistics just written
                 TransformStack.load(tmp)
             except TransformError as exc:
-                raise CheckpointError(f"{directory}: the transforms do not fit the statistics ({exc})") from None
+                raise CheckpointError(
+                    f"{directory}: the transforms do not fit the statistics ({exc})"
+                ) from None
         if official_config is not None:
             (tmp / OFFICIAL_CONFIG_FILE).write_text(json.dumps(official_config, indent=1))
         if directory.exists():

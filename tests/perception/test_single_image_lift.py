@@ -1,5 +1,6 @@
 """The single-image lift of one observation, without MediaPipe: the fitted joints project onto the
-keypoints, and the left-hand storage convention (mirror image of a right hand = a left hand with root M R M, same fingers)."""
+keypoints, and the left-hand storage convention (mirror image of a right hand = a left hand with root
+M R M, same fingers)."""
 
 from __future__ import annotations
 
