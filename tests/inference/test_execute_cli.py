@@ -46,21 +46,6 @@ def server(tiny_model_dir):
     srv.stop()
 
 
-@pytest.fixture
-def recorded(monkeypatch):
-    """Every request the client sends and the reply it gets."""
-    calls = []
-    infer = PolicyClient.infer
-
-    def recording(self, observation):
-        reply = infer(self, observation)
-        calls.append((observation, reply))
-        return reply
-
-    monkeypatch.setattr(PolicyClient, "infer", recording)
-    return calls
-
-
 def _execute(server, *args):
     return CliRunner().invoke(
         app,

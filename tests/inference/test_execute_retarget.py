@@ -12,7 +12,6 @@ pytest.importorskip("dex_retargeting", reason="dex-retargeting is not installed 
 from retarget.robot_hand import FLEX, SPREAD, urdf_text, write_hand
 
 from handvla.cli import app
-from handvla.inference.client import PolicyClient
 from handvla.inference.execution import HUMAN_HAND, RobotDriver, human_chunk_to_targets
 from handvla.inference.predictor import Predictor
 from handvla.inference.server import PolicyServer, ServerConfig
@@ -48,21 +47,6 @@ def hand(tmp_path_factory):
     """``(urdf_dir, config, urdf)`` of the generated right hand."""
     urdf_dir, config = write_hand(tmp_path_factory.mktemp("hand"))
     return urdf_dir, config, urdf_dir / "test_hand" / "test_hand_right.urdf"
-
-
-@pytest.fixture
-def recorded(monkeypatch):
-    """Every request the client sends and the reply it gets."""
-    calls = []
-    infer = PolicyClient.infer
-
-    def recording(self, observation):
-        reply = infer(self, observation)
-        calls.append((observation, reply))
-        return reply
-
-    monkeypatch.setattr(PolicyClient, "infer", recording)
-    return calls
 
 
 def _execute(server, *args):
