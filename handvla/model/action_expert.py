@@ -11,10 +11,12 @@ embeddings, all adaLN modulations of all steps (with ``1 + scale`` folded in), a
 mask keeps the condition and state tokens from seeing the actions, those two tokens' path through every
 block at every step — is computed once per call in batched matmuls; each step only embeds the actions
 and runs the 16 action tokens through the attention/MLP stacks (attending to the kept q, k, v of the
-two first tokens), both CFG branches in one batch. On a CPU float32 build the per-step linears run
-on oneDNN copies of the weights laid out once (:class:`~handvla.model.dit_layers.InferenceLinear`, fc1
-fused with its GELU), and the norms, attention and residual updates between them run on one thread
-(they are too small to gain from a parallel region); attention is SDPA with ``is_causal``.
+two first tokens), both CFG branches in one batch. Samples of one observation (``predict_action``
+tiles it) share that condition path: it runs once per distinct observation. On a CPU float32 build
+the per-step linears run on oneDNN copies of the weights laid out once
+(:class:`~handvla.model.dit_layers.InferenceLinear`), and the norms, attention and residual updates
+between them run on one thread (they are too small to gain from a parallel region); attention is SDPA
+with ``is_causal``.
 ``benchmarks/action_expert.py`` times it against the official sampler.
 """
 
@@ -403,14 +405,23 @@ class ActionExpert(nn.Module):
             return ddim_sample_loop(eps_naive, noise, steps) * amask
 
         linears, final_linear = self._inference_linears(linear_precision)
-        z_emb = self.z_embedder.linear(z_raw)  # [M, 1, H], M = reps·N
-        s_emb = self.embed_state(state, state_mask).repeat(reps, 1, 1)
-        c_all = z_emb[None, :, 0] + self.t_embedder(t_all)[:, None]  # [S, M, H]
+        # The condition path runs once per distinct observation (predict_action tiles one observation
+        # for several samples), then its rows are spread over the samples.
+        firsts, rows = _distinct_rows(cog.flatten(1), state.to(dtype), state_mask.to(dtype))
+        z_u = z_raw.unflatten(0, (reps, n))[:, firsts].flatten(0, 1)
+        z_emb = self.z_embedder.linear(z_u)  # [U, 1, H], U = reps × distinct observations
+        s_emb = self.embed_state(state[firsts], state_mask[firsts]).repeat(reps, 1, 1)
+        c_all = z_emb[None, :, 0] + self.t_embedder(t_all)[:, None]  # [S, U, H]
         block_mods = [_one_plus_scale(block.modulation(c_all), 6, (1, 4)) for block in self.blocks]
-        final_mods = _one_plus_scale(self.final_layer.modulation(c_all), 2, (1,))  # [S, M, 2, H]
+        final_mods = _one_plus_scale(self.final_layer.modulation(c_all), 2, (1,))  # [S, U, 2, H]
         positions = self.positional_embedding
-        prefix = torch.cat([z_emb, s_emb], dim=1) + positions[:2]  # condition and state tokens [M, 2, H]
-        prefix_qkv = self._prefix_qkv(prefix, block_mods, linears)  # per block [S, M, 2, 3H]
+        prefix = torch.cat([z_emb, s_emb], dim=1) + positions[:2]  # condition and state tokens [U, 2, H]
+        prefix_qkv = self._prefix_qkv(prefix, block_mods, linears)  # per block [S, U, 2, 3H]
+        if rows is not None:  # [S, U, ...] → [S, M, ...], M = reps·N
+            spread = torch.cat([rows + k * len(firsts) for k in range(reps)])
+            block_mods = [mods[:, spread] for mods in block_mods]
+            final_mods = final_mods[:, spread]
+            prefix_qkv = [kept[:, spread] for kept in prefix_qkv]
         action_pos = positions[2:]
 
         def eps_fast(i: int, x: Tensor) -> Tensor:
@@ -463,6 +474,24 @@ class ActionExpert(nn.Module):
 _INFERENCE_LINEARS: weakref.WeakKeyDictionary[
     ActionExpert, tuple[tuple[Any, ...], list[BlockLinears], InferenceLinear]
 ] = weakref.WeakKeyDictionary()
+
+
+def _distinct_rows(*columns: Tensor) -> tuple[Tensor, Tensor | None]:
+    """The distinct rows of ``columns`` (each ``[N, ...]``, rows compared exactly over all of them):
+    ``(firsts, rows)``, ``firsts`` ``[U]`` the first index of each distinct row and ``rows`` ``[N]`` the
+    position in ``firsts`` of each row's copy, or ``None`` when all N rows differ (then ``firsts`` is
+    ``0..N-1``)."""
+    n = columns[0].shape[0]
+    order = torch.arange(n, device=columns[0].device)
+    if n == 1:
+        return order, None
+    key = torch.cat([c.reshape(n, -1) for c in columns], dim=1)
+    _, inverse = torch.unique(key, dim=0, return_inverse=True)
+    distinct = int(inverse.max()) + 1
+    if distinct == n:
+        return order, None
+    firsts = torch.full((distinct,), n, device=key.device).scatter_reduce_(0, inverse, order, "amin")
+    return firsts, inverse
 
 
 def _one_plus_scale(mod: Tensor, chunks: int, scale_chunks: tuple[int, ...]) -> Tensor:

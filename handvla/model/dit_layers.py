@@ -46,7 +46,7 @@ class InferenceLinear:
     ``torch.nn.functional.linear`` repacks the weight on every call, and at the sampler's few rows (2
     CFG branches × 18 tokens per observation) MKL's small-GEMM path also leaves a core idle; a weight
     reordered once (``torch.ops.mkldnn._reorder_linear_weight``) feeds oneDNN's matmul, which threads
-    small row counts and fuses the tanh-GELU of the MLP. Elsewhere (CUDA, float64, builds without
+    small row counts. Elsewhere (CUDA, float64, builds without
     oneDNN) it is plain ``F.linear``. The reordered copy is a snapshot: rebuild it when the weights change.
 
     ``precision`` other than ``float32`` trades accuracy for fewer weight bytes per step (an option,
@@ -73,10 +73,9 @@ class InferenceLinear:
 
     def __call__(self, x: Tensor, gelu_tanh: bool = False) -> Tensor:
         """``[..., in]`` → ``[..., out]``, followed by GELU(tanh) when ``gelu_tanh``."""
-        if self.packed is not None:
-            attr, algorithm = ("gelu", "tanh") if gelu_tanh else ("none", "")
-            return torch.ops.mkldnn._linear_pointwise(x, self.packed, self.bias, attr, [], algorithm)
-        if self.quantized is not None:
+        if self.packed is not None:  # not fused: oneDNN's GELU post-op is slower than F.gelu after it
+            out = torch.ops.mkldnn._linear_pointwise(x, self.packed, self.bias, "none", [], "")
+        elif self.quantized is not None:
             out = torch.ops.quantized.linear_dynamic(x.contiguous(), self.quantized, True)
         elif self.precision == "bfloat16":
             out = F.linear(x.to(torch.bfloat16), self.weight).to(x.dtype)
@@ -169,15 +168,21 @@ class HeadRMSNorm(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """``[..., dim]`` → same shape."""
+        return self.apply_weight(x, self.weight)
+
+    def apply_weight(self, x: Tensor, weight: Tensor) -> Tensor:
+        """This norm of ``x`` ``[..., dim]`` with ``weight`` (broadcast against ``x``) in place of
+        ``self.weight``: e.g. q and k stacked ``[..., 2, heads, dim]`` with both norms' weights
+        ``[2, 1, dim]``, normalised in one pass (the same values as two separate calls)."""
         if self.variant == "rms":
-            return F.rms_norm(x, (self.dim,), self.weight, self.eps)
+            return F.rms_norm(x, (self.dim,), eps=self.eps) * weight
         if x.device.type == "cpu":
             # Same unbiased variance as torch.var (to float rounding), ~7x faster for 64-d rows on CPU.
             centred = x - x.mean(dim=-1, keepdim=True)
             var = (centred * centred).sum(dim=-1, keepdim=True) / (self.dim - 1)
         else:
             var = torch.var(x, dim=-1, keepdim=True)  # unbiased; one fused kernel on accelerators
-        return x * torch.rsqrt(var + self.eps) * self.weight
+        return x * torch.rsqrt(var + self.eps) * weight
 
     def extra_repr(self) -> str:
         return f"{self.dim}, eps={self.eps}, variant={self.variant!r}"
@@ -209,8 +214,10 @@ class CausalSelfAttention(nn.Module):
         """The projected q, k, v ``[N, L, 3H]`` → per-head QK-normed causal attention ``[N, L, H]``
         (before ``proj``); the causal mask is SDPA's ``is_causal`` flag, never a tensor."""
         n, length, _ = qkv.shape
-        q, k, v = qkv.view(n, length, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
-        q, k = self.q_norm(q), self.k_norm(k)  # each [N, heads, L, head_dim]
+        qkv = qkv.view(n, length, 3, self.num_heads, self.head_dim)
+        weights = torch.stack([self.q_norm.weight, self.k_norm.weight])[:, None]  # [2, 1, head_dim]
+        q, k = self.q_norm.apply_weight(qkv[:, :, :2], weights).permute(2, 0, 3, 1, 4).unbind(0)
+        v = qkv[:, :, 2].transpose(1, 2)  # q, k, v each [N, heads, L, head_dim]
         out = F.scaled_dot_product_attention(q, k, v, is_causal=True)
         return out.transpose(1, 2).reshape(n, length, self.num_heads * self.head_dim)
 

@@ -327,6 +327,24 @@ def test_official_expert_sample_matches_float64_reference() -> None:
     assert_equal_up_to_rounding(got, ref, _sampling_passes(5.0))
 
 
+@pytest.mark.parametrize("cfg_scale", [1.0, 5.0])
+def test_sample_repeated_observations(cfg_scale: float) -> None:
+    """Rows that repeat an observation (predict_action tiles one for several samples) share one condition
+    path: each sample equals that observation sampled alone with its own noise, whatever the order."""
+    model = ActionExpert.from_official_state_dict(_official_sd(_expert())).eval()
+    _, amask, _, cog, state, smask = _inputs(2)
+    order = torch.tensor([1, 0, 1, 1, 0])
+    noise = torch.randn(5, 16, 192, generator=torch.Generator().manual_seed(5))
+    got = model.sample(cog[order], state[order], smask[order], amask[order], cfg_scale=cfg_scale, noise=noise)
+    for i, row in enumerate(order.tolist()):
+        one = slice(row, row + 1)
+        alone = model.sample(
+            cog[one], state[one], smask[one], amask[one], cfg_scale=cfg_scale, noise=noise[i : i + 1]
+        )
+        assert_equal_up_to_rounding(got[i : i + 1], alone, _sampling_passes(cfg_scale))
+    assert not torch.allclose(got[0], got[2])  # same observation, other noise
+
+
 def test_inference_linears_follow_weight_changes() -> None:
     """Changing a weight in place (an optimiser step) or loading new weights rebuilds the sampler's
     weight copies: sampling never uses stale weights."""
