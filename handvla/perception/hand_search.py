@@ -24,21 +24,35 @@ it is given a crop that holds the hand. `search_hands` therefore runs, on one RG
    size: a finger read as a small hand). This is what keeps the extra passes from inventing hands, and
    why they may look for candidates at a lower confidence (`CANDIDATE_CONFIDENCE`) than the one the
    full frame and the verification use.
+5. **Landmark scan**, when fewer than `ENOUGH_HANDS` hands are kept: the palm detector never fires on
+   some hands (fists, hands side on), which the landmark network reads well once a crop frames them
+   (`handvla.perception.landmark_net`). The network reads `scan_crops` (the whole image and the tiles,
+   upright); a window whose presence is at least `SCAN_PRESENCE` is re-read `REFINE_STEPS` + 1 times,
+   each time in the crop aligned on the previous reading (as MediaPipe's tracking does), and the
+   re-read that moves least under its own next re-read (the most self-consistent one; a fist's re-reads
+   can drift down the forearm) is kept if its presence is at least `ACCEPT_PRESENCE`. Such readings,
+   the most self-consistent first, become hands when they overlap no hand kept so far (nor are a piece of
+   one) and when the same crop mirrored is read as a hand too (presence at least `ACCEPT_PRESENCE`) of the
+   mirrored side (voted probability at least `VERIFY_SIDE_SCORE`).
 
 Cost per image, in landmarker calls (each one palm detection plus one landmark pass per hand, about as
 fast as a full-frame call on these input sizes, since MediaPipe resizes every input): 1-2 when the
 full frame finds enough hands; otherwise 2 + 2 rotations + the tiles (``ceil`` of the tile count per
-scale along each side, about 3x3 + 2x2 on a 4:3 image) + 2 per merged candidate.
+scale along each side, about 3x3 + 2x2 on a 4:3 image) + 2 per merged candidate, then the scan: one
+landmark-network pass per scan window, `REFINE_STEPS` + 2 per window that holds a hand, one per mirror
+check (a network pass costs a fraction of a landmarker call: no palm detection).
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from handvla.perception.handedness import box_iou, mirror_vote, unmirror
+from handvla.perception.landmark_net import Crop, LandmarkNet, NetHand, aligned_crop
 from handvla.perception.mediapipe_hands import crop_square, open_landmarker, run_landmarker, shifted
 from handvla.perception.protocols import HandObservation
 
@@ -50,6 +64,10 @@ VERIFY_CROP = 2.0
 CANDIDATE_CONFIDENCE = 0.1
 PART_SIZE = 0.5
 VERIFY_SIDE_SCORE = 0.8
+SCAN_PRESENCE = 0.5
+ACCEPT_PRESENCE = 0.9
+REFINE_STEPS = 4
+SCAN_ANGLES = (0.0,)
 
 
 def _unrotated(obs: HandObservation, quarter_turns: int, size: tuple[int, int]) -> HandObservation:
@@ -116,6 +134,81 @@ def _part_of(obs: HandObservation, hands: list[HandObservation]) -> bool:
     return False
 
 
+def scan_crops(size: tuple[int, int]) -> list[Crop]:
+    """The windows of the landmark scan on an image of ``(height, width)``: the whole image (a square of its
+    longer side about its centre) and the tiles of `tile_windows` at `TILE_SCALES`, each upright."""
+    h, w = size
+    crops = [Crop((w / 2.0, h / 2.0), float(max(h, w)))]
+    for scale in TILE_SCALES:
+        crops += [
+            Crop((x0 + side / 2.0, y0 + side / 2.0), float(side))
+            for x0, y0, side in tile_windows(size, scale)
+        ]
+    return crops
+
+
+def _settled(net: LandmarkNet, image: np.ndarray, reading: NetHand) -> tuple[NetHand, float] | None:
+    """A scan reading followed to a hand (module docstring, step 5): ``(reading, drift)`` for the most
+    self-consistent of `REFINE_STEPS` re-reads in aligned crops (``drift``: mean keypoint move to its own
+    next re-read over the hand's size), or None when none is present enough."""
+    readings = [reading]
+    for _ in range(REFINE_STEPS + 1):
+        readings.append(net(image, aligned_crop(readings[-1].keypoints_2d)))
+    best: tuple[NetHand, float] | None = None
+    for current, following in itertools.pairwise(readings[1:]):
+        if current.presence < ACCEPT_PRESENCE:
+            continue
+        size = max(float(np.ptp(current.keypoints_2d, axis=0).max()), 1e-9)
+        drift = float(np.linalg.norm(following.keypoints_2d - current.keypoints_2d, axis=1).mean()) / size
+        if best is None or drift < best[1]:
+            best = (current, drift)
+    return best
+
+
+def _net_hand(net: LandmarkNet, image: np.ndarray, reading: NetHand) -> HandObservation | None:
+    """A settled reading as a hand when its mirror image is a hand too and the two agree on its side."""
+    mirrored = net(image, reading.crop, mirror=True)
+    if mirrored.presence < ACCEPT_PRESENCE:
+        return None
+    right = (reading.right + 1.0 - mirrored.right) / 2.0
+    vote = max(right, 1.0 - right)
+    if vote < VERIFY_SIDE_SCORE:
+        return None
+    return HandObservation(
+        side="right" if right >= 0.5 else "left",
+        score=float(min(reading.presence, vote)),
+        keypoints_2d=reading.keypoints_2d,
+        keypoints_z=reading.keypoints_z - reading.keypoints_z[0],
+        world=reading.world,
+    )
+
+
+def scan_hands(
+    image: np.ndarray, hands: list[HandObservation], model_path: str | Path | None = None
+) -> list[HandObservation]:
+    """The hands the landmark network finds on its own in `scan_crops` of ``image`` beyond ``hands``
+    (module docstring, step 5), the most self-consistent readings first."""
+    net = LandmarkNet(model_path)
+    settled: list[tuple[NetHand, float]] = []
+    for crop in scan_crops(image.shape[:2]):
+        for angle in SCAN_ANGLES:
+            reading = net(image, Crop(crop.center, crop.side, angle))
+            if reading.presence >= SCAN_PRESENCE and (result := _settled(net, image, reading)) is not None:
+                settled.append(result)
+    found: list[HandObservation] = []
+    for reading, _ in sorted(settled, key=lambda pair: pair[1]):
+        known = hands + found
+        candidate = HandObservation(
+            "right", reading.presence, reading.keypoints_2d, reading.keypoints_z, reading.world
+        )
+        if _overlaps(candidate, known) or _part_of(candidate, known):
+            continue
+        hand = _net_hand(net, image, reading)
+        if hand is not None:
+            found.append(hand)
+    return found
+
+
 def search_hands(
     image_rgb: np.ndarray, model_path: str | Path | None = None, confidence: float = 0.3
 ) -> list[HandObservation]:
@@ -151,4 +244,6 @@ def search_hands(
             verified = _verify(landmarker, image, candidate)
             if verified is not None and not _overlaps(verified, hands) and not _part_of(verified, hands):
                 hands.append(verified)
+    if len(hands) < ENOUGH_HANDS:
+        hands += scan_hands(image, hands, model_path)
     return hands

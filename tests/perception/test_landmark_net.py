@@ -1,0 +1,109 @@
+"""The landmark network on crops of our choosing: crop geometry, what the network says on real hands
+(present, the right side, the mirrored side mirrored), and the landmark scan finding a fist the palm
+detector misses."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+from hand_model import needs_model
+from test_single_image import shared_file  # noqa: F401 - the fixture
+
+from handvla.perception.hand_search import scan_crops, scan_hands, search_hands
+from handvla.perception.landmark_net import CROP_SCALE, INPUT_SIZE, Crop, LandmarkNet, aligned_crop
+
+
+def test_crop_maps_image_to_input_and_back():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        crop = Crop(tuple(rng.uniform(0, 500, 2)), float(rng.uniform(20, 400)), float(rng.uniform(-4, 4)))
+        points = rng.uniform(-100, 600, (7, 2))
+        affine = crop.to_input()
+        inputs = points @ affine[:, :2].T + affine[:, 2]
+        np.testing.assert_allclose(crop.to_image(inputs), points, atol=1e-9)
+        # the crop's centre is the input's centre; its side spans the input
+        np.testing.assert_allclose(np.asarray(crop.center) @ affine[:, :2].T + affine[:, 2], [112, 112])
+        up = np.array([np.sin(crop.angle), -np.cos(crop.angle)])  # the image direction that becomes up
+        step = (np.asarray(crop.center) + up * crop.side / 2) @ affine[:, :2].T + affine[:, 2]
+        np.testing.assert_allclose(step, [INPUT_SIZE / 2, 0.0], atol=1e-9)
+
+
+def test_aligned_crop_puts_the_hand_axis_up_and_frames_the_hand():
+    wrist_up = np.zeros((21, 2))
+    wrist_up[1:, 1] = -np.linspace(10, 100, 20)  # fingers straight up from the wrist at the origin
+    wrist_up[1:, 0] = np.tile([-20, -7, 7, 20], 5)
+    wrist_up[[5, 9, 13], 0] = [-10.0, 0.0, 10.0]  # the MCPs about the hand's axis
+    for angle in (0.0, 0.7, -2.0, np.pi):
+        c, s = np.cos(angle), np.sin(angle)
+        points = wrist_up @ np.array([[c, -s], [s, c]]).T + [300.0, 200.0]
+        crop = aligned_crop(points)
+        assert np.isclose(np.angle(np.exp(1j * (crop.angle - angle))), 0.0, atol=1e-9)
+        affine = crop.to_input()
+        inputs = points @ affine[:, :2].T + affine[:, 2]
+        assert (inputs > 0).all() and (inputs < INPUT_SIZE).all()
+        assert inputs[0, 1] > inputs[9, 1]  # wrist below the middle finger's MCP
+        assert np.isclose(crop.side, CROP_SCALE * 100.0)
+
+
+def test_scan_crops_hold_the_whole_image_and_the_tiles():
+    crops = scan_crops((334, 512))
+    assert crops[0] == Crop((256.0, 167.0), 512.0)
+    assert all(c.angle == 0.0 for c in crops) and len(crops) > 10
+
+
+def _freihand(shared_file):  # noqa: F811
+    root = shared_file("hand_images/freihand/test_freihand.json").parent
+    data = json.loads((root / "test_freihand.json").read_text())
+    names = {img["id"]: img["file_name"] for img in data["images"]}
+    for ann in data["annotations"]:
+        keypoints = np.asarray(ann["keypoints"], dtype=np.float64).reshape(21, 3)[:, :2]
+        image = cv2.cvtColor(cv2.imread(str(root / names[ann["image_id"]])), cv2.COLOR_BGR2RGB)
+        yield image, keypoints
+
+
+@needs_model
+def test_network_reads_real_right_hands(shared_file):  # noqa: F811
+    """FreiHAND's right hands, each read in the crop aligned on its annotated keypoints: present, right,
+    keypoints near the annotation; mirrored, a left hand; a crop of noise holds no hand."""
+    net = LandmarkNet()
+    count = 0
+    for image, keypoints in _freihand(shared_file):
+        crop = aligned_crop(keypoints)
+        reading = net(image, crop)
+        size = np.ptp(keypoints, axis=0).max()
+        assert reading.presence > 0.9 and reading.right > 0.5
+        assert np.linalg.norm(reading.keypoints_2d - keypoints, axis=1).mean() < 0.2 * size
+        assert net(image, crop, mirror=True).right < 0.5
+        assert reading.world.shape == (21, 3) and np.ptp(reading.world, axis=0).max() < 0.3  # metres
+        count += 1
+    assert count == 8
+    noise = np.random.default_rng(0).integers(0, 255, (224, 224, 3), dtype=np.uint8)
+    assert net(noise, Crop((112.0, 112.0), 224.0)).presence < 0.5
+
+
+@needs_model
+def test_scan_finds_a_fist_the_palm_detector_misses(shared_file):  # noqa: F811
+    """InterHand2.6M's thumbs-up fist: no palm detection on the whole image, and the landmark scan finds
+    one right hand whose wrist and MCPs lie on the annotated hand."""
+    from handvla.perception.mediapipe_hands import detect_hands
+
+    root = shared_file("hand_images/interhand2.6m/test_interhand2.6m_data.json").parent
+    info = next(i for i in json.loads((root / "test_interhand2.6m_data.json").read_text())["images"]
+                if i["file_name"] == "image2017.jpg")  # fmt: skip
+    camera = json.loads((root / "test_interhand2.6m_camera.json").read_text())[str(info["capture"])]
+    cam = info["camera"]
+    joints = json.loads((root / "test_interhand2.6m_joint_3d.json").read_text())
+    world = np.asarray(joints[str(info["capture"])][str(info["frame_idx"])]["world_coord"])[:21]  # right
+    in_cam = (world - np.asarray(camera["campos"][cam])) @ np.asarray(camera["camrot"][cam]).T
+    true = in_cam[:, :2] / in_cam[:, 2:] * camera["focal"][cam] + camera["princpt"][cam]
+    centre, half = (true.min(0) + true.max(0)) / 2, np.ptp(true, axis=0) / 2 * 1.25
+    image = cv2.cvtColor(cv2.imread(str(root / "image2017.jpg")), cv2.COLOR_BGR2RGB)
+    assert detect_hands(image) == []
+    found = scan_hands(image, [])
+    assert [hand.side for hand in found] == ["right"]
+    assert [hand.side for hand in search_hands(image)] == ["right"]
+    wrist_mcps = found[0].keypoints_2d[[0, 5, 9, 13, 17]]
+    assert (np.abs(wrist_mcps - centre) <= half).all(), (wrist_mcps, centre, half)
+    assert found[0].score > 0.8
