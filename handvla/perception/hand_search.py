@@ -34,6 +34,9 @@ it is given a crop that holds the hand. `search_hands` therefore runs, on one RG
    the most self-consistent first, become hands when they overlap no hand kept so far (nor are a piece of
    one) and when the same crop mirrored is read as a hand too (presence at least `ACCEPT_PRESENCE`) of the
    mirrored side (voted probability at least `VERIFY_SIDE_SCORE`).
+6. **Size**: a hand whose keypoint box is under `MIN_HAND_PX` on its longer side is dropped wherever it
+   was found (before it can count towards `ENOUGH_HANDS`): the zoomed tiles make the detector fire on
+   blobs of a few pixels, and a hand that small gives no usable keypoints anyway.
 
 Cost per image, in landmarker calls (each one palm detection plus one landmark pass per hand, about as
 fast as a full-frame call on these input sizes, since MediaPipe resizes every input): 1-2 when the
@@ -68,6 +71,7 @@ SCAN_PRESENCE = 0.5
 ACCEPT_PRESENCE = 0.9
 REFINE_STEPS = 4
 SCAN_ANGLES = (0.0,)
+MIN_HAND_PX = 24.0
 
 
 def _unrotated(obs: HandObservation, quarter_turns: int, size: tuple[int, int]) -> HandObservation:
@@ -222,7 +226,7 @@ def search_hands(
         open_landmarker(model_path, confidence, num_hands=ENOUGH_HANDS) as landmarker,
         open_landmarker(model_path, min(confidence, CANDIDATE_CONFIDENCE), num_hands=ENOUGH_HANDS) as seeker,
     ):
-        hands = _voted(landmarker, image)
+        hands = [hand for hand in _voted(landmarker, image) if _hand_side(hand) >= MIN_HAND_PX]
         if len(hands) >= ENOUGH_HANDS:
             return hands
         candidates: list[HandObservation] = []
@@ -237,6 +241,7 @@ def search_hands(
                 tile = np.ascontiguousarray(image[y0 : y0 + side, x0 : x0 + side])
                 candidates += [shifted(h, x0, y0) for h in run_landmarker(seeker, tile)]
         merged: list[HandObservation] = []
+        candidates = [hand for hand in candidates if _hand_side(hand) >= MIN_HAND_PX]
         for candidate in sorted(candidates, key=lambda h: -h.score):
             if not _overlaps(candidate, hands + merged):
                 merged.append(candidate)
@@ -244,6 +249,12 @@ def search_hands(
             verified = _verify(landmarker, image, candidate)
             if verified is not None and not _overlaps(verified, hands) and not _part_of(verified, hands):
                 hands.append(verified)
+    hands = [hand for hand in hands if _hand_side(hand) >= MIN_HAND_PX]  # a verified re-read may shrink
     if len(hands) < ENOUGH_HANDS:
-        hands += scan_hands(image, hands, model_path)
+        hands += [hand for hand in scan_hands(image, hands, model_path) if _hand_side(hand) >= MIN_HAND_PX]
     return hands
+
+
+def _hand_side(hand: HandObservation) -> float:
+    """The longer side of the hand's keypoint box, pixels."""
+    return float(np.ptp(hand.keypoints_2d, axis=0).max())

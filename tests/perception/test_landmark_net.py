@@ -11,7 +11,7 @@ import numpy as np
 from hand_model import needs_model
 from test_single_image import shared_file  # noqa: F401 - the fixture
 
-from handvla.perception.hand_search import scan_crops, scan_hands, search_hands
+from handvla.perception.hand_search import MIN_HAND_PX, scan_crops, scan_hands, search_hands
 from handvla.perception.landmark_net import CROP_SCALE, INPUT_SIZE, Crop, LandmarkNet, aligned_crop
 
 
@@ -107,3 +107,17 @@ def test_scan_finds_a_fist_the_palm_detector_misses(shared_file):  # noqa: F811
     wrist_mcps = found[0].keypoints_2d[[0, 5, 9, 13, 17]]
     assert (np.abs(wrist_mcps - centre) <= half).all(), (wrist_mcps, centre, half)
     assert found[0].score > 0.8
+
+
+@needs_model
+def test_no_tiny_hands_on_the_example_clip(shared_file):  # noqa: F811
+    """Frames 0 and 24 of the VITRA example clip: one right hand each (the tiles once read a 14-px blob
+    on the table edge as a second hand); nothing found is smaller than `MIN_HAND_PX`."""
+    capture = cv2.VideoCapture(str(shared_file("vitra_example/03cc49c3-a7d1-445b-9a2a-545c4fae6843.mp4")))
+    for index in (0, 24):
+        capture.set(cv2.CAP_PROP_POS_FRAMES, index)
+        ok, frame = capture.read()
+        assert ok
+        hands = search_hands(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+        assert [hand.side for hand in hands] == ["right"]
+        assert all(np.ptp(hand.keypoints_2d, axis=0).max() >= MIN_HAND_PX for hand in hands)
