@@ -32,7 +32,7 @@ it is given a crop that holds the hand. `search_hands` therefore runs, on one RG
    re-read that moves least under its own next re-read (the most self-consistent one; a fist's re-reads
    can drift down the forearm) is kept if its presence is at least `ACCEPT_PRESENCE`. Such readings,
    the most self-consistent first, become hands when they overlap no hand kept so far (nor are a piece of
-   one) and when the same crop mirrored is read as a hand too (presence at least `ACCEPT_PRESENCE`) of the
+   one) and when the same crop mirrored is read as a hand too (presence at least `SCAN_PRESENCE`) of the
    mirrored side (voted probability at least `VERIFY_SIDE_SCORE`).
 6. **Size**: a hand whose keypoint box is under `MIN_HAND_PX` on its longer side is dropped wherever it
    was found (before it can count towards `ENOUGH_HANDS`): the zoomed tiles make the detector fire on
@@ -172,7 +172,7 @@ def _settled(net: LandmarkNet, image: np.ndarray, reading: NetHand) -> tuple[Net
 def _net_hand(net: LandmarkNet, image: np.ndarray, reading: NetHand) -> HandObservation | None:
     """A settled reading as a hand when its mirror image is a hand too and the two agree on its side."""
     mirrored = net(image, reading.crop, mirror=True)
-    if mirrored.presence < ACCEPT_PRESENCE:
+    if mirrored.presence < SCAN_PRESENCE:
         return None
     right = (reading.right + 1.0 - mirrored.right) / 2.0
     vote = max(right, 1.0 - right)
