@@ -119,7 +119,8 @@ def _plots(results: Sequence[DatasetAnalysis], queries: np.ndarray | None, out: 
             if len(f):
                 ax.loglog(f, n, label=r.name)
         ax.set(title=pos, xlabel="frequency f", ylabel="distinct words appearing >= f times")
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[1]:  # a part of speech no dataset has words of gets no legend
+            ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "vocabulary.png", dpi=110)
     plt.close(fig)
