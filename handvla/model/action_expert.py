@@ -29,6 +29,7 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from handvla.actions.layout import CHUNK, UNIFIED_ACTION_DIM, UNIFIED_STATE_DIM, LossComponent
@@ -404,7 +405,7 @@ class ActionExpert(nn.Module):
 
             return ddim_sample_loop(eps_naive, noise, steps) * amask
 
-        linears, final_linear = self._inference_linears(linear_precision)
+        linears, final_linear, final_modulation = self._inference_linears(linear_precision)
         # The condition path runs once per distinct observation (predict_action tiles one observation
         # for several samples), then its rows are spread over the samples.
         firsts, rows = _distinct_rows(cog.flatten(1), state.to(dtype), state_mask.to(dtype))
@@ -412,8 +413,9 @@ class ActionExpert(nn.Module):
         z_emb = self.z_embedder.linear(z_u)  # [U, 1, H], U = reps × distinct observations
         s_emb = self.embed_state(state[firsts], state_mask[firsts]).repeat(reps, 1, 1)
         c_all = z_emb[None, :, 0] + self.t_embedder(t_all)[:, None]  # [S, U, H]
-        block_mods = [_one_plus_scale(block.modulation(c_all), 6, (1, 4)) for block in self.blocks]
-        final_mods = _one_plus_scale(self.final_layer.modulation(c_all), 2, (1,))  # [S, U, 2, H]
+        silu_c = F.silu(c_all)  # every adaLN_modulation is SiLU → Linear
+        block_mods = [_one_plus_scale(bl.modulation(silu_c), 6, (1, 4)) for bl in linears]
+        final_mods = _one_plus_scale(final_modulation(silu_c), 2, (1,))  # [S, U, 2, H]
         positions = self.positional_embedding
         prefix = torch.cat([z_emb, s_emb], dim=1) + positions[:2]  # condition and state tokens [U, 2, H]
         prefix_qkv = self._prefix_qkv(prefix, block_mods, linears)  # per block [S, U, 2, 3H]
@@ -454,25 +456,27 @@ class ActionExpert(nn.Module):
 
     def _inference_linears(
         self, precision: LinearPrecision = "float32"
-    ) -> tuple[list[BlockLinears], InferenceLinear]:
-        """The :class:`InferenceLinear` copies of the per-step linears (blocks and output layer), made on
-        the first call and again whenever a parameter was replaced or changed in place (its storage or
-        version counter differs: loading, an optimiser step, ``.to()``), so sampling never uses stale
-        weights. With oneDNN the copies double the memory of those weights while the expert lives; kept
-        outside the module (a weak-keyed table), copying, pickling and state dicts never see them. One
-        ``precision`` is kept at a time: asking for another rebuilds them."""
+    ) -> tuple[list[BlockLinears], InferenceLinear, InferenceLinear]:
+        """The :class:`InferenceLinear` copies of the sampler's linears: per block (`BlockLinears`), the
+        output layer's linear and its adaLN linear. Made on the first call and again whenever a parameter
+        was replaced or changed in place (its storage or version counter differs: loading, an optimiser
+        step, ``.to()``), so sampling never uses stale weights. With oneDNN the copies double the memory
+        of those weights (all but the embedders') while the expert lives; kept outside the module (a
+        weak-keyed table), copying, pickling and state dicts never see them. One ``precision`` is kept at
+        a time: asking for another rebuilds them."""
         key = (precision, *((p.data_ptr(), p._version, p.dtype, p.device) for p in self.parameters()))
         cached = _INFERENCE_LINEARS.get(self)
         if cached is None or cached[0] != key:
             rows = 2 * (self.config.num_tokens - 2)  # one observation's action tokens, both CFG branches
             linears = [BlockLinears.of(block, rows, precision) for block in self.blocks]
-            cached = (key, linears, InferenceLinear(self.final_layer.linear, rows, precision))
+            final = InferenceLinear(self.final_layer.linear, rows, precision)
+            cached = (key, linears, final, InferenceLinear(self.final_layer.adaLN_modulation[1], rows))
             _INFERENCE_LINEARS[self] = cached
-        return cached[1], cached[2]
+        return cached[1], cached[2], cached[3]
 
 
 _INFERENCE_LINEARS: weakref.WeakKeyDictionary[
-    ActionExpert, tuple[tuple[Any, ...], list[BlockLinears], InferenceLinear]
+    ActionExpert, tuple[tuple[Any, ...], list[BlockLinears], InferenceLinear, InferenceLinear]
 ] = weakref.WeakKeyDictionary()
 
 

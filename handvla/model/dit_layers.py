@@ -305,18 +305,22 @@ class DiTBlock(nn.Module):
 
 @dataclass(frozen=True)
 class BlockLinears:
-    """The :class:`InferenceLinear` copies of one :class:`DiTBlock`'s four token-wise linears."""
+    """The :class:`InferenceLinear` copies of one :class:`DiTBlock`'s four token-wise linears (in
+    ``precision``) and of its adaLN linear ``modulation`` (always float32: it runs once per call, on
+    the SiLU of the conditioning)."""
 
     qkv: InferenceLinear
     proj: InferenceLinear
     fc1: InferenceLinear
     fc2: InferenceLinear
+    modulation: InferenceLinear
 
     @classmethod
     def of(cls, block: DiTBlock, rows_hint: int, precision: LinearPrecision = "float32") -> BlockLinears:
-        """Copies of ``block``'s attention and MLP linears."""
+        """Copies of ``block``'s attention, MLP and adaLN linears."""
         linears = (block.attn.qkv, block.attn.proj, block.mlp.fc1, block.mlp.fc2)
-        return cls(*(InferenceLinear(linear, rows_hint, precision) for linear in linears))
+        per_step = (InferenceLinear(linear, rows_hint, precision) for linear in linears)
+        return cls(*per_step, InferenceLinear(block.adaLN_modulation[1], rows_hint))
 
 
 class FinalLayer(nn.Module):

@@ -316,9 +316,12 @@ def test_official_expert_sample_matches_float64_reference() -> None:
     _, amask, _, cog, state, smask = _inputs(2)
     noise = torch.randn(2, 16, 192, generator=torch.Generator().manual_seed(11))
     got = model.sample(cog, state, smask, amask, noise=noise)
-    linears, final = model._inference_linears()
+    linears, final, final_modulation = model._inference_linears()
     onednn = torch.backends.mkldnn.is_available()
-    assert all((lin.packed is not None) == onednn for lin in (linears[0].qkv, linears[-1].fc2, final))
+    assert all(
+        (lin.packed is not None) == onednn
+        for lin in (linears[0].qkv, linears[-1].fc2, linears[-1].modulation, final, final_modulation)
+    )
     model64 = copy.deepcopy(model).double()  # the float64 copy falls back to F.linear
     cog, state, amask64, noise = cog.double(), state.double(), amask.double(), noise.double()
     with torch.no_grad():
