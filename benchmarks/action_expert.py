@@ -11,7 +11,9 @@ Variants, timed interleaved call by call (other processes' load hits them alike)
   2N-row DiT forward with every embedding recomputed at each step.
 * ``ours-bfloat16``, ``ours-int8``: the lower-precision options of ``ours``
   (``linear_precision``; ``--precisions``), each with its largest difference to ``ours`` on the same
-  noise.
+  noise; each timed in a pass of its own, interleaved with the baseline (``official``, else ``naive``)
+  and given as a ratio to it (the sampler keeps one precision's weight copies at a time, so
+  interleaving two precisions would time their rebuilding).
 * ``official``: the official ``DiffusionPolicy.sample`` (``--official PATH``: a microsoft/VITRA checkout;
   its DiT needs ``timm`` importable, e.g. ``pip install --target DIR --no-deps timm==0.9.10`` and
   ``PYTHONPATH=DIR``), loaded with the same weights. timm imports torchvision for image code the DiT
@@ -241,6 +243,7 @@ def main() -> None:
             )
 
         fns: dict[str, Callable[[], torch.Tensor]] = {"ours": ours, "naive": naive}
+        lower_fns: dict[str, Callable[[], torch.Tensor]] = {}
         for precision in args.precisions:
             if precision == "int8" and device.type != "cpu":
                 continue
@@ -252,7 +255,7 @@ def main() -> None:
                     cog, state, smask, amask, args.steps, args.cfg_scale, noise=noise(), linear_precision=p
                 )
 
-            fns[f"ours-{precision}"] = lower
+            lower_fns[f"ours-{precision}"] = lower
         if policy is not None:
 
             def official(cog=cog, state=state, smask=smask, amask=amask, n=n) -> torch.Tensor:
@@ -265,18 +268,24 @@ def main() -> None:
             reference = fns["official" if policy is not None else "naive"]()
             got = ours()
             diff = (got - reference).abs().max().item()
-            lower_diffs = {
-                name: (fn() - got).abs().max().item() for name, fn in fns.items() if name.startswith("ours-")
-            }
+            lower_diffs = {name: (fn() - got).abs().max().item() for name, fn in lower_fns.items()}
             ms = _time_ms(fns, device, args.warmup, args.runs)
             gemm, attention, rest = profile_split(ours) if device.type == "cpu" else (float("nan"),) * 3
-        base = ms["official" if policy is not None else "naive"][0]
+            # The sampler keeps the weight copies of one precision at a time: each option is timed in a
+            # pass of its own against the same baseline, so that no call pays for rebuilding them.
+            base_name = "official" if policy is not None else "naive"
+            base = ms[base_name][0]
+            ratios = {name: median / base for name, (median, _) in ms.items()}
+            for name, fn in lower_fns.items():
+                times = _time_ms({name: fn, base_name: fns[base_name]}, device, args.warmup, args.runs)
+                ms[name] = times[name]
+                ratios[name] = times[name][0] / times[base_name][0]
         print(
             f"\nN = {n}: max |ours - {'official' if policy is not None else 'naive'}| = {diff:.2e} "
             f"(samples up to {reference.abs().max().item():.1f})"
         )
         for name, (median, low) in ms.items():
-            line = f"  {name:>8}: {median:8.1f} ms (min {low:7.1f})  {median / base:5.3f}x"
+            line = f"  {name:>8}: {median:8.1f} ms (min {low:7.1f})  {ratios[name]:5.3f}x"
             if name == "ours":
                 line += f"  {ours_bytes / (median / 1e3) / 1e9:5.1f} GB/s of weights"
             elif name in ("official", "naive"):
