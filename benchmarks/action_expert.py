@@ -6,7 +6,7 @@ Variants, timed interleaved call by call (other processes' load hits them alike)
 
 * ``ours``: :meth:`ActionExpert.sample`, default path, on an expert built by
   :meth:`ActionExpert.from_official_state_dict` (condition, state, timestep embeddings and adaLN
-  modulations once per call; oneDNN-laid-out weights for the per-step linears).
+  modulations once per call; oneDNN-laid-out weights for the linears).
 * ``naive``: ``sample(..., cache_condition=False)``: the official loop's arithmetic in our code, a full
   2N-row DiT forward with every embedding recomputed at each step.
 * ``ours-bfloat16``, ``ours-int8``: the lower-precision options of ``ours``
@@ -142,16 +142,17 @@ def copy_bandwidth_gbs(device: torch.device, mib: int = 512, runs: int = 5) -> f
 
 def weight_bytes_per_call(model: ActionExpert, steps: int) -> tuple[int, int]:
     """Bytes of weights one sample call reads: (ours, the official loop). Ours reads the token-wise
-    weights (attention, MLP, action embedder, output linear) at every step, the blocks' attention and
-    MLP once more for the condition and state tokens of all steps, and the rest (adaLN, condition,
-    state and timestep embedders) once; the official loop reads every parameter at every step."""
+    weights (attention, MLP, action embedder, output linear) at every step (the condition and state
+    tokens of all steps share step 0's read) and the rest (adaLN, condition, state and timestep
+    embedders) once; the official loop reads every parameter at every step."""
     total = sum(p.numel() for p in model.parameters())
     block_modules = [m for b in model.blocks for m in (b.attn, b.mlp)]
-    blocks = sum(p.numel() for m in block_modules for p in m.parameters())
-    per_step = blocks + sum(
-        p.numel() for m in (model.x_embedder, model.final_layer.linear) for p in m.parameters()
+    per_step = sum(
+        p.numel()
+        for m in (*block_modules, model.x_embedder, model.final_layer.linear)
+        for p in m.parameters()
     )
-    return (per_step * steps + blocks + total - per_step) * FLOAT_BYTES, total * steps * FLOAT_BYTES
+    return (per_step * steps + total - per_step) * FLOAT_BYTES, total * steps * FLOAT_BYTES
 
 
 def profile_split(fn: Callable[[], object]) -> tuple[float, float, float]:

@@ -9,9 +9,10 @@ Sampling (:meth:`ActionExpert.sample`) is DDIM with classifier-free guidance. Ev
 depend on the noisy actions — the cognition/null-condition and state embeddings, the timestep
 embeddings, all adaLN modulations of all steps (with ``1 + scale`` folded in), and, since the causal
 mask keeps the condition and state tokens from seeing the actions, those two tokens' path through every
-block at every step — is computed once per call in batched matmuls; each step only embeds the actions
-and runs the 16 action tokens through the attention/MLP stacks (attending to the kept q, k, v of the
-two first tokens), both CFG branches in one batch. Samples of one observation (``predict_action``
+block at every step — is computed once per call in batched matmuls, those two tokens' path sharing
+step 0's matmuls (each weight read once for both); each later step only embeds the actions and runs the
+16 action tokens through the attention/MLP stacks (attending to the kept q, k, v of the two first
+tokens), both CFG branches in one batch. Samples of one observation (``predict_action``
 tiles it) share that condition path: it runs once per distinct observation. On a CPU float32 build
 the per-step linears run on oneDNN copies of the weights laid out once
 (:class:`~handvla.model.dit_layers.InferenceLinear`), and the norms, attention and residual updates
@@ -46,6 +47,7 @@ from handvla.model.dit_layers import (
     QKNorm,
     StateEmbedder,
     TimestepEmbedder,
+    TokenGroup,
     single_thread,
 )
 
@@ -418,12 +420,16 @@ class ActionExpert(nn.Module):
         final_mods = _one_plus_scale(final_modulation(silu_c), 2, (1,))  # [S, U, 2, H]
         positions = self.positional_embedding
         prefix = torch.cat([z_emb, s_emb], dim=1) + positions[:2]  # condition and state tokens [U, 2, H]
-        prefix_qkv = self._prefix_qkv(prefix, block_mods, linears)  # per block [S, U, 2, 3H]
-        if rows is not None:  # [S, U, ...] → [S, M, ...], M = reps·N
-            spread = torch.cat([rows + k * len(firsts) for k in range(reps)])
-            block_mods = [mods[:, spread] for mods in block_mods]
-            final_mods = final_mods[:, spread]
-            prefix_qkv = [kept[:, spread] for kept in prefix_qkv]
+        spread = None if rows is None else torch.cat([rows + k * len(firsts) for k in range(reps)])
+
+        def to_rows(per_distinct: Tensor) -> Tensor:
+            """``[S, U, ...]`` → ``[S, M, ...]``, M = reps·N."""
+            return per_distinct if spread is None else per_distinct[:, spread]
+
+        step_mods = [to_rows(mods) for mods in block_mods]  # per block [S, M, 6, H]
+        final_mods = to_rows(final_mods)
+        first_prefix = prefix if spread is None else prefix[spread]  # [M, 2, H]
+        prefix_qkv: list[Tensor] = []  # per block [S - 1, M, 2, 3H], filled by step 0
         action_pos = positions[2:]
 
         def eps_fast(i: int, x: Tensor) -> Tensor:
@@ -432,27 +438,47 @@ class ActionExpert(nn.Module):
                 torch.add(self.x_embedder(x, amask), action_pos, out=tokens[:n])
                 if guided:
                     tokens[n:] = tokens[:n]
-            for block, mods, block_linears, kept in zip(
-                self.blocks, block_mods, linears, prefix_qkv, strict=True
-            ):
-                tokens = block.forward_inference(tokens, mods[i], block_linears, prefix_qkv=kept[i])
+            if i == 0:
+                sequences = torch.cat([first_prefix, tokens], dim=1)  # the whole 2 + 16 tokens
+                first_mods = [mods[0] for mods in step_mods]
+                later = self._first_pass(sequences, prefix, block_mods, first_mods, linears)
+                prefix_qkv.extend(to_rows(kept) for kept in later)
+                tokens = sequences[:, 2:]
+            else:
+                for block, mods, block_linears, kept in zip(
+                    self.blocks, step_mods, linears, prefix_qkv, strict=True
+                ):
+                    block.forward_inference(tokens, mods[i], block_linears, prefix_qkv=kept[i - 1])
             return combine(self.final_layer.forward_inference(tokens, final_mods[i], final_linear))
 
         return ddim_sample_loop(eps_fast, noise, steps) * amask
 
-    def _prefix_qkv(
-        self, prefix: Tensor, block_mods: Sequence[Tensor], linears: Sequence[BlockLinears]
+    def _first_pass(
+        self,
+        sequences: Tensor,
+        prefix: Tensor,
+        block_mods: Sequence[Tensor],
+        first_mods: Sequence[Tensor],
+        linears: Sequence[BlockLinears],
     ) -> list[Tensor]:
-        """Each block's q, k, v projections ``[S, M, 2, 3H]`` of the condition and state tokens at every
-        step, from one pass over all S steps at once (``prefix`` ``[M, 2, H]``, ``block_mods`` per block
-        ``[S, M, 6, H]``). Under the causal mask those two tokens never see the actions, so they are the
-        same at a step whatever the noisy actions are: the steps then run the 16 action tokens only."""
+        """Step 0's DiT pass on ``sequences`` ``[M, 2 + 16, H]`` (updated in place; ``first_mods`` per
+        block ``[M, 6, H]``), sharing every linear with the condition and state tokens ``prefix``
+        ``[U, 2, H]`` of the later steps (``block_mods`` per block ``[S, U, 6, H]``), so that each weight
+        is read once for both. Under the causal mask those two tokens never see the actions, so their
+        q, k, v at a step are the same whatever the noisy actions are: the later steps then run the 16
+        action tokens only. Returns each block's q, k, v of the prefix at steps 1..S-1,
+        ``[S - 1, U, 2, 3H]``."""
         steps, rows = block_mods[0].shape[:2]
-        tokens = prefix.expand(steps, *prefix.shape).reshape(steps * rows, *prefix.shape[1:]).clone()
+        later = prefix.expand(steps - 1, *prefix.shape).reshape((steps - 1) * rows, *prefix.shape[1:]).clone()
         kept: list[Tensor] = []
-        for block, mods, block_linears in zip(self.blocks, block_mods, linears, strict=True):
-            tokens = block.forward_inference(tokens, mods.flatten(0, 1), block_linears, keep_qkv=kept)
-        return [qkv.unflatten(0, (steps, rows)) for qkv in kept]
+        for block, mods, first, block_linears in zip(
+            self.blocks, block_mods, first_mods, linears, strict=True
+        ):
+            groups = [TokenGroup(sequences, first)]
+            if steps > 1:
+                groups.append(TokenGroup(later, mods[1:].flatten(0, 1), keep_qkv=kept))
+            block.forward_groups(groups, block_linears)
+        return [qkv.unflatten(0, (steps - 1, rows)) for qkv in kept]
 
     def _inference_linears(
         self, precision: LinearPrecision = "float32"

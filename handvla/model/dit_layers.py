@@ -11,7 +11,7 @@ import contextlib
 import math
 import threading
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -268,39 +268,77 @@ class DiTBlock(nn.Module):
         prefix_qkv: Tensor | None = None,
         keep_qkv: list[Tensor] | None = None,
     ) -> Tensor:
-        """The same block for sampling, on a fresh ``x`` ``[N, L, H]`` that it updates in place.
+        """The same block for sampling, on a fresh ``x`` ``[N, L, H]`` that it updates in place (one
+        `TokenGroup`; see :meth:`forward_groups`)."""
+        self.forward_groups([TokenGroup(x, mod, prefix_qkv, keep_qkv)], linears)
+        return x
 
-        ``mod`` ``[N, 6, H]`` holds the six modulation vectors with ``1 + scale`` already added (once per
-        call, not per step); ``linears`` are the block's :class:`InferenceLinear` copies.
+    def forward_groups(self, groups: Sequence[TokenGroup], linears: BlockLinears) -> None:
+        """The block for sampling on independent groups of sequences at once, each group's ``x``
+        updated in place; ``linears`` are the block's :class:`InferenceLinear` copies.
 
-        Causal attention lets a sequence be split: the first P tokens never see the later ones. With
-        ``prefix_qkv`` ``[N, P, 3H]`` (this block's q, k, v projections of those P tokens, kept by an
-        earlier call through ``keep_qkv``), ``x`` holds only the tokens after them, which attend to the
-        prefix as if the whole sequence ran. ``keep_qkv`` receives this call's q, k, v projections.
+        The groups share each token-wise linear (their rows concatenated: the weights are read once
+        for all of them), while norms, modulation and attention stay per group.
         """
-        hidden = x.shape[-1]
-        shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = mod[:, None].unbind(2)
-        with single_thread(x.device):
-            h = torch.addcmul(shift_msa, F.layer_norm(x, (hidden,), eps=self.norm1.eps), scale_msa)
-        qkv = linears.qkv(h)
-        if keep_qkv is not None:
-            keep_qkv.append(qkv)
-        with single_thread(x.device):
-            if prefix_qkv is None:
-                mixed = self.attn.mix(qkv)
-            else:  # the prefix's rows are recomputed by SDPA (a few rows) and dropped
-                mixed = self.attn.mix(torch.cat([prefix_qkv, qkv], dim=1))[:, prefix_qkv.shape[1] :]
-        attended = linears.proj(mixed)
-        with single_thread(x.device):
-            x.addcmul_(gate_msa, attended)
-            h = torch.addcmul(shift_mlp, F.layer_norm(x, (hidden,), eps=self.norm2.eps), scale_mlp)
-        out = linears.fc2(linears.fc1(h, gelu_tanh=True))
-        with single_thread(x.device):
-            return x.addcmul_(gate_mlp, out)
+        hidden = groups[0].x.shape[-1]
+        chunks = [group.mod[:, None].unbind(2) for group in groups]  # shift, scale, gate (msa, mlp)
+        with single_thread(groups[0].x.device):
+            hs = [
+                torch.addcmul(c[0], F.layer_norm(g.x, (hidden,), eps=self.norm1.eps), c[1])
+                for g, c in zip(groups, chunks, strict=True)
+            ]
+        qkvs = _row_wise(linears.qkv, hs)
+        mixed = []
+        with single_thread(groups[0].x.device):
+            for group, qkv in zip(groups, qkvs, strict=True):
+                if group.keep_qkv is not None:
+                    group.keep_qkv.append(qkv)
+                if group.prefix_qkv is None:
+                    mixed.append(self.attn.mix(qkv))
+                else:  # the prefix's rows are recomputed by SDPA (a few rows) and dropped
+                    both = torch.cat([group.prefix_qkv, qkv], dim=1)
+                    mixed.append(self.attn.mix(both)[:, group.prefix_qkv.shape[1] :])
+        attended = _row_wise(linears.proj, mixed)
+        with single_thread(groups[0].x.device):
+            hs = []
+            for group, c, out in zip(groups, chunks, attended, strict=True):
+                group.x.addcmul_(c[2], out)
+                hs.append(torch.addcmul(c[3], F.layer_norm(group.x, (hidden,), eps=self.norm2.eps), c[4]))
+        outs = _row_wise(lambda h: linears.fc2(linears.fc1(h, gelu_tanh=True)), hs)
+        with single_thread(groups[0].x.device):
+            for group, c, out in zip(groups, chunks, outs, strict=True):
+                group.x.addcmul_(c[5], out)
 
     def forward(self, x: Tensor, c: Tensor) -> Tensor:
         """x ``[N, L, H]``, conditioning c ``[N, H]`` → ``[N, L, H]``."""
         return self.forward_modulated(x, self.modulation(c))
+
+
+@dataclass(frozen=True)
+class TokenGroup:
+    """Sequences that :meth:`DiTBlock.forward_groups` runs: ``x`` ``[N, L, H]`` (updated in place) and its
+    modulation ``mod`` ``[N, 6, H]`` (the six vectors, ``1 + scale`` already added).
+
+    Causal attention lets a sequence be split: the first P tokens never see the later ones. With
+    ``prefix_qkv`` ``[N, P, 3H]`` (this block's q, k, v projections of those P tokens, kept by an earlier
+    call through ``keep_qkv``), ``x`` holds only the tokens after them, which attend to the prefix as if
+    the whole sequence ran. ``keep_qkv`` receives the group's q, k, v projections ``[N, L, 3H]``.
+    """
+
+    x: Tensor
+    mod: Tensor
+    prefix_qkv: Tensor | None = None
+    keep_qkv: list[Tensor] | None = None
+
+
+def _row_wise(fn: Callable[[Tensor], Tensor], hs: Sequence[Tensor]) -> list[Tensor]:
+    """``fn`` (row-wise, ``[R, in]`` → ``[R, out]``) on the rows of every ``[..., in]`` tensor of ``hs``
+    in one call, split back to ``[..., out]`` each."""
+    if len(hs) == 1:
+        return [fn(hs[0])]
+    rows = [h.reshape(-1, h.shape[-1]) for h in hs]
+    out = fn(torch.cat(rows))
+    return [o.view(*h.shape[:-1], -1) for o, h in zip(out.split([r.shape[0] for r in rows]), hs, strict=True)]
 
 
 @dataclass(frozen=True)
