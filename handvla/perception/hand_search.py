@@ -70,7 +70,6 @@ VERIFY_SIDE_SCORE = 0.8
 SCAN_PRESENCE = 0.5
 ACCEPT_PRESENCE = 0.9
 REFINE_STEPS = 4
-SCAN_ANGLES = (0.0,)
 MIN_HAND_PX = 24.0
 
 
@@ -195,10 +194,9 @@ def scan_hands(
     net = LandmarkNet(model_path)
     settled: list[tuple[NetHand, float]] = []
     for crop in scan_crops(image.shape[:2]):
-        for angle in SCAN_ANGLES:
-            reading = net(image, Crop(crop.center, crop.side, angle))
-            if reading.presence >= SCAN_PRESENCE and (result := _settled(net, image, reading)) is not None:
-                settled.append(result)
+        reading = net(image, crop)
+        if reading.presence >= SCAN_PRESENCE and (result := _settled(net, image, reading)) is not None:
+            settled.append(result)
     found: list[HandObservation] = []
     for reading, _ in sorted(settled, key=lambda pair: pair[1]):
         known = hands + found
