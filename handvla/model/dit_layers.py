@@ -212,7 +212,9 @@ class CausalSelfAttention(nn.Module):
 
     def mix(self, qkv: Tensor) -> Tensor:
         """The projected q, k, v ``[N, L, 3H]`` → per-head QK-normed causal attention ``[N, L, H]``
-        (before ``proj``); the causal mask is SDPA's ``is_causal`` flag, never a tensor."""
+        (before ``proj``); the causal mask is SDPA's ``is_causal`` flag, never a tensor. q and k are
+        normalised in one pass with their own weights (``q_norm`` and ``k_norm`` share variant and eps:
+        both are built from the same arguments)."""
         n, length, _ = qkv.shape
         qkv = qkv.view(n, length, 3, self.num_heads, self.head_dim)
         weights = torch.stack([self.q_norm.weight, self.k_norm.weight])[:, None]  # [2, 1, head_dim]

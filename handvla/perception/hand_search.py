@@ -120,14 +120,16 @@ def _verify(landmarker, image: np.ndarray, candidate: HandObservation) -> HandOb
     return best if best.score >= VERIFY_SIDE_SCORE else None
 
 
-def _overlaps(obs: HandObservation, hands: list[HandObservation]) -> bool:
-    return any(box_iou(obs.keypoints_2d, h.keypoints_2d) >= MERGE_IOU for h in hands)
+def _overlaps(points: np.ndarray, hands: list[HandObservation]) -> bool:
+    """Whether the keypoints ``points`` ``(21, 2)`` are one of ``hands`` (box IoU >= `MERGE_IOU`)."""
+    return any(box_iou(points, h.keypoints_2d) >= MERGE_IOU for h in hands)
 
 
-def _part_of(obs: HandObservation, hands: list[HandObservation]) -> bool:
-    """Whether ``obs`` is a piece of one of ``hands`` (module docstring, step 4): at least half of its
-    keypoint box inside that hand's, and its longer side under `PART_SIZE` of that hand's."""
-    lo, hi = obs.keypoints_2d.min(0), obs.keypoints_2d.max(0)
+def _part_of(points: np.ndarray, hands: list[HandObservation]) -> bool:
+    """Whether the keypoints ``points`` ``(21, 2)`` are a piece of one of ``hands`` (module docstring,
+    step 4): at least half of their box inside that hand's, and its longer side under `PART_SIZE` of that
+    hand's."""
+    lo, hi = points.min(0), points.max(0)
     area = max(float(np.prod(hi - lo)), 1e-9)
     for hand in hands:
         hlo, hhi = hand.keypoints_2d.min(0), hand.keypoints_2d.max(0)
@@ -200,10 +202,7 @@ def scan_hands(
     found: list[HandObservation] = []
     for reading, _ in sorted(settled, key=lambda pair: pair[1]):
         known = hands + found
-        candidate = HandObservation(
-            "right", reading.presence, reading.keypoints_2d, reading.keypoints_z, reading.world
-        )
-        if _overlaps(candidate, known) or _part_of(candidate, known):
+        if _overlaps(reading.keypoints_2d, known) or _part_of(reading.keypoints_2d, known):
             continue
         hand = _net_hand(net, image, reading)
         if hand is not None:
@@ -241,11 +240,13 @@ def search_hands(
         merged: list[HandObservation] = []
         candidates = [hand for hand in candidates if _hand_side(hand) >= MIN_HAND_PX]
         for candidate in sorted(candidates, key=lambda h: -h.score):
-            if not _overlaps(candidate, hands + merged):
+            if not _overlaps(candidate.keypoints_2d, hands + merged):
                 merged.append(candidate)
         for candidate in merged:
             verified = _verify(landmarker, image, candidate)
-            if verified is not None and not _overlaps(verified, hands) and not _part_of(verified, hands):
+            if verified is None:
+                continue
+            if not _overlaps(verified.keypoints_2d, hands) and not _part_of(verified.keypoints_2d, hands):
                 hands.append(verified)
     hands = [hand for hand in hands if _hand_side(hand) >= MIN_HAND_PX]  # a verified re-read may shrink
     if len(hands) < ENOUGH_HANDS:

@@ -53,9 +53,9 @@ def test_a_small_hand_inside_a_kept_hand_is_a_piece_of_it():
     fingertip = _hand([[80.0, 90.0], [95.0, 115.0]])
     twin = _hand([[10.0, 20.0], [110.0, 130.0]], side="left")  # interlocked hands: alike in size
     apart = _hand([[200.0, 200.0], [215.0, 225.0]])
-    assert _part_of(fingertip, [big])
-    assert not _part_of(twin, [big])
-    assert not _part_of(apart, [big])
+    assert _part_of(fingertip.keypoints_2d, [big])
+    assert not _part_of(twin.keypoints_2d, [big])
+    assert not _part_of(apart.keypoints_2d, [big])
 
 
 @needs_model
