@@ -18,8 +18,11 @@ it is given a crop that holds the hand. `search_hands` therefore runs, on one RG
    vote). The hand is kept when a hand is found there whose box overlaps the candidate's
    (IoU >= `MERGE_IOU`) and whose side the crop and its mirror image agree on (voted probability >=
    `VERIFY_SIDE_SCORE`: the views of a real hand agree, those of hand-like texture, a face or a printed
-   photo, need not), and that re-detection, fitted in a crop that frames the hand, replaces the
-   candidate. A candidate the model does not find again when it is framed is dropped, and so is one that
+   photo, need not), and when the landmark network, read in crops aligned on that re-detection, settles
+   on a hand (the test of step 5: presence at least `ACCEPT_PRESENCE` on the most self-consistent of its
+   re-reads; shiny kitchen fittings pass the landmarker's own checks and fail this one). That
+   re-detection, fitted in a crop that frames the hand, replaces the candidate. A candidate the model
+   does not find again when it is framed is dropped, and so is one that
    is a piece of a hand already kept (half of its box inside that hand's, less than `PART_SIZE` of its
    size: a finger read as a small hand). This is what keeps the extra passes from inventing hands, and
    why they may look for candidates at a lower confidence (`CANDIDATE_CONFIDENCE`) than the one the
@@ -41,7 +44,8 @@ it is given a crop that holds the hand. `search_hands` therefore runs, on one RG
 Cost per image, in landmarker calls (each one palm detection plus one landmark pass per hand, about as
 fast as a full-frame call on these input sizes, since MediaPipe resizes every input): 1-2 when the
 full frame finds enough hands; otherwise 2 + 2 rotations + the tiles (``ceil`` of the tile count per
-scale along each side, about 3x3 + 2x2 on a 4:3 image) + 2 per merged candidate, then the scan: one
+scale along each side, about 3x3 + 2x2 on a 4:3 image) + 2 per merged candidate (and `REFINE_STEPS` +
+2 network passes per re-detected one), then the scan: one
 landmark-network pass per scan window, `REFINE_STEPS` + 2 per window that holds a hand, one per mirror
 check (a network pass costs a fraction of a landmarker call: no palm detection).
 """
@@ -193,7 +197,11 @@ def scan_hands(
 ) -> list[HandObservation]:
     """The hands the landmark network finds on its own in `scan_crops` of ``image`` beyond ``hands``
     (module docstring, step 5), the most self-consistent readings first."""
-    net = LandmarkNet(model_path)
+    return _scan(LandmarkNet(model_path), image, hands)
+
+
+def _scan(net: LandmarkNet, image: np.ndarray, hands: list[HandObservation]) -> list[HandObservation]:
+    """`scan_hands` with an open network."""
     settled: list[tuple[NetHand, float]] = []
     for crop in scan_crops(image.shape[:2]):
         reading = net(image, crop)
@@ -242,15 +250,20 @@ def search_hands(
         for candidate in sorted(candidates, key=lambda h: -h.score):
             if not _overlaps(candidate.keypoints_2d, hands + merged):
                 merged.append(candidate)
+        net = LandmarkNet(model_path)
         for candidate in merged:
             verified = _verify(landmarker, image, candidate)
-            if verified is None:
+            if (
+                verified is None
+                or _overlaps(verified.keypoints_2d, hands)
+                or _part_of(verified.keypoints_2d, hands)
+            ):
                 continue
-            if not _overlaps(verified.keypoints_2d, hands) and not _part_of(verified.keypoints_2d, hands):
+            if _settled(net, image, net(image, aligned_crop(verified.keypoints_2d))) is not None:
                 hands.append(verified)
     hands = [hand for hand in hands if _hand_side(hand) >= MIN_HAND_PX]  # a verified re-read may shrink
     if len(hands) < ENOUGH_HANDS:
-        hands += [hand for hand in scan_hands(image, hands, model_path) if _hand_side(hand) >= MIN_HAND_PX]
+        hands += [hand for hand in _scan(net, image, hands) if _hand_side(hand) >= MIN_HAND_PX]
     return hands
 
 

@@ -121,3 +121,21 @@ def test_no_tiny_hands_on_the_example_clip(shared_file):  # noqa: F811
         hands = search_hands(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
         assert [hand.side for hand in hands] == ["right"]
         assert all(np.ptp(hand.keypoints_2d, axis=0).max() >= MIN_HAND_PX for hand in hands)
+
+
+@needs_model
+def test_no_hands_on_the_kitchen_sink(shared_file):  # noqa: F811
+    """Frames 104 and 112 of the HaWoR kitchen clip at 960x540: the tiles find hand-like candidates on the
+    steel sink (upper right, away from both hands), which the landmarker re-detects with an agreeing side
+    and the landmark network does not settle on; no hand may be kept there."""
+    capture = cv2.VideoCapture(str(shared_file("hawor_kitchen/video_0.mp4")))
+    for index in (104, 112):
+        capture.set(cv2.CAP_PROP_POS_FRAMES, index)
+        ok, frame = capture.read()
+        assert ok
+        hands = search_hands(cv2.cvtColor(cv2.resize(frame, (960, 540)), cv2.COLOR_BGR2RGB))
+        assert hands, index
+        for hand in hands:  # the sink: x > 700 px above y = 380 px in frame 104, x > 880 px in frame 112
+            wrist = hand.keypoints_2d[0]
+            on_sink = wrist[0] > 700 and wrist[1] < 380 if index == 104 else wrist[0] > 880
+            assert not on_sink, (index, wrist)
