@@ -10,7 +10,12 @@ Runs the path of ``handvla hands`` (`handvla.perception.single_image.estimate_ha
   21 2D keypoints in OpenPose order with a visibility flag, no camera (the default FoV is used);
 * ``vitra_example/images`` with their state files (``fov_x`` gives ``K``): the reference hand's 21 joints
   are the default skeleton's forward kinematics of the file's ``global_orient`` / ``hand_pose`` at its
-  ``transl`` (no MANO model here), so only its wrist and rotation are compared in 3D.
+  ``transl`` (no MANO model here), so only its wrist and rotation are compared in 3D;
+* every frame of the VITRA example clip (egocentric, moving head camera, the right hand picking up a
+  spray bottle), each as a single image, against the official annotation: its camera-space right-hand
+  joints projected with its intrinsics scaled to the clip's width give the 2D keypoints and the wrist
+  depth, its camera-space wrist rotation the rotation (HaWoR's labels, not motion capture: no
+  root-relative figure); the annotation has no left hand, so any left hand found is a false hand.
 
 Per annotated hand: **detected** when a found hand's 2D wrist and four finger MCPs (keypoints 0, 5, 9,
 13, 17) all lie inside the box of the annotated keypoints (COCO sources: the annotated bbox) grown by
@@ -20,7 +25,8 @@ distance among the pairs that pass). Of the detected: **side** correct (where th
 the box area), and with the true ``K``: **root-relative** 21-joint error (mm, no rotation alignment) and
 **wrist depth** error (% of the true depth). VITRA: **wrist rotation** error (degrees, stored
 convention). A found hand paired with no annotated hand is a **false hand**. Figures are medians over
-hands per source; the last line pools all sources.
+hands per source; the line ``all`` pools the single images (the dev set), and the clip's frames follow
+on a line of their own.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from handvla.episodes import read_episode
 from handvla.episodes.npy_io import decode_episode_bytes
 from handvla.geometry import geodesic_angle, intrinsics_from_fov, intrinsics_matrix, project
 from handvla.inference.state_file import load_image
@@ -43,7 +50,9 @@ from handvla.perception.single_image import DEFAULT_FOV_X_DEG, ImageHand, estima
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 CHECK_JOINTS = (0, 5, 9, 13, 17)  # wrist and the four finger MCPs (OpenPose order)
 BOX_GROWTH = 1.25
-SOURCES = ("interhand2.6m", "freihand", "onehand10k", "vitra_example")
+SOURCES = ("interhand2.6m", "freihand", "onehand10k", "vitra_example")  # the dev set, pooled in "all"
+EXTRA_SOURCES = ("vitra_clip",)  # reported after the pooled line, on their own
+CLIP = "03cc49c3-a7d1-445b-9a2a-545c4fae6843"
 
 
 @dataclass
@@ -67,6 +76,26 @@ class TrueImage:
     K: np.ndarray | None
     hands: list[TrueHand] = field(default_factory=list)
     joints_3d: bool = False  # whether the root-relative joint error is meaningful
+    frame: int | None = None  # ``path`` is a video and this its frame
+
+    @property
+    def name(self) -> str:
+        return self.path.name if self.frame is None else f"{self.path.name}#{self.frame}"
+
+
+def read_pixels(image: TrueImage) -> np.ndarray:
+    """The RGB ``(H, W, 3)`` uint8 pixels of ``image`` (one decoded frame when it is a video's)."""
+    if image.frame is None:
+        return np.asarray(load_image(image.path)[0])
+    import cv2
+
+    capture = cv2.VideoCapture(str(image.path))
+    capture.set(cv2.CAP_PROP_POS_FRAMES, image.frame)
+    ok, frame = capture.read()
+    capture.release()
+    if not ok:
+        raise SystemExit(f"{image.path}: cannot read frame {image.frame}")
+    return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
 
 
 def _points_box(points: np.ndarray) -> np.ndarray:
@@ -143,6 +172,28 @@ def vitra_examples(root: Path) -> list[TrueImage]:
     return out
 
 
+def vitra_clip(root: Path) -> list[TrueImage]:
+    import cv2
+
+    video = root / f"{CLIP}.mp4"
+    ref = read_episode(root / f"Ego4D_{CLIP}_ep_example.npy")
+    capture = cv2.VideoCapture(str(video))
+    width = capture.get(cv2.CAP_PROP_FRAME_WIDTH)
+    capture.release()
+    K = ref.intrinsics.copy()
+    K[:2] *= width / (2.0 * ref.intrinsics[0, 2])  # the annotation's intrinsics are for the original size
+    out = []
+    for index in range(ref.num_frames):
+        true = TrueImage("vitra_clip", video, K, frame=index)
+        if ref.kept("right")[index]:
+            joints = ref.right.joints_camspace[index].astype(np.float64)
+            uv = project(joints, K)
+            orient = ref.right.global_orient_camspace[index].astype(np.float64)
+            true.hands.append(TrueHand(uv, np.ones(21, bool), _points_box(uv), "right", joints, orient))
+        out.append(true)
+    return out
+
+
 def load_sources(data: Path) -> list[TrueImage]:
     images = []
     hand_images = data / "hand_images"
@@ -154,6 +205,8 @@ def load_sources(data: Path) -> list[TrueImage]:
         images += coco(hand_images / "onehand10k", "test_onehand10k.json", "onehand10k", None)
     if (data / "vitra_example" / "images").is_dir():
         images += vitra_examples(data / "vitra_example" / "images")
+    if (data / "vitra_example" / f"{CLIP}.mp4").is_file():
+        images += vitra_clip(data / "vitra_example")
     return images
 
 
@@ -200,7 +253,7 @@ def evaluate(image: TrueImage, found: list[ImageHand]) -> tuple[list[HandResult]
     pairs = dict((j, i) for i, j in pair(found, image.hands))
     results = []
     for j, true in enumerate(image.hands):
-        res = HandResult(image.source, image.path.name, true.side, j in pairs)
+        res = HandResult(image.source, image.name, true.side, j in pairs)
         if res.detected:
             f = found[pairs[j]]
             res.side_ok = None if true.side is None else f.side == true.side
@@ -254,7 +307,7 @@ def main() -> None:
         raise SystemExit(f"no annotated images under {args.data}")
     per_source: dict[str, tuple[list[HandResult], int, int, float]] = {}
     for image in images:
-        rgb = np.asarray(load_image(image.path)[0])
+        rgb = read_pixels(image)
         K = (
             image.K
             if image.K is not None
@@ -271,7 +324,7 @@ def main() -> None:
                 print(f"  {r.source}/{r.image} {r.side}: detected {r.detected} side_ok {r.side_ok} "
                       f"2d {r.err_2d} root {r.root_mm} depth {r.depth_pct} rot {r.rot_deg}")  # fmt: skip
             sides = [(f.side, round(f.score, 2)) for f in found]
-            print(f"  {image.source}/{image.path.name}: found {sides}, false {false}")
+            print(f"  {image.source}/{image.name}: found {sides}, false {false}")
     print(f"confidence {args.confidence:g}; medians over detected hands")
     pooled: list[HandResult] = []
     pooled_false = pooled_images = 0
@@ -286,6 +339,10 @@ def main() -> None:
         pooled_images += n_images
         pooled_time += seconds
     print(summary_line("all", pooled, pooled_images, pooled_false, pooled_time))
+    for source in EXTRA_SOURCES:
+        if source in per_source:
+            hands, false, n_images, seconds = per_source[source]
+            print(summary_line(source, hands, n_images, false, seconds))
 
 
 if __name__ == "__main__":
