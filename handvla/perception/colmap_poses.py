@@ -61,7 +61,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from handvla.geometry import invert_se3
 from handvla.perception.focal_selfcal import FOCAL_RANGE, focal_from_fundamentals
 from handvla.perception.klt_tracks import FeatureTracks, select_keyframes, track_features
-from handvla.perception.native_logs import quiet_native_logs
+from handvla.perception.native_logs import native_logs_shown, quiet_native_logs
 from handvla.perception.protocols import CameraPoses
 from handvla.perception.track_registration import register_frame, triangulate_tracks
 
@@ -143,7 +143,7 @@ class ColmapPoses:
         """Poses of ``frames`` (``fps`` is part of the estimator protocol; keyframes follow parallax)."""
         import pycolmap
 
-        pycolmap.logging.minloglevel = 2  # COLMAP logs every image at INFO level
+        pycolmap.logging.minloglevel = _colmap_log_level()
 
         h, w = frames[0].shape[:2]
         tracks = track_features(frames, masks, max_corners=self.max_corners)
@@ -223,6 +223,14 @@ def _camera_spec(K: np.ndarray | None, focal: float | None, size: tuple[int, int
     return "SIMPLE_PINHOLE", f"{f:.6f},{w / 2:.3f},{h / 2:.3f}"
 
 
+def _colmap_log_level() -> int:
+    """COLMAP's glog ``minloglevel``: everything under ``--verbose``, else fatal lines only. COLMAP logs
+    every image at INFO level, and at ERROR level the outcomes this module turns into an `SfMError`
+    with its own message ("Failed to create any sparse model" on a clip without camera motion), which
+    the caller reports per video."""
+    return 0 if native_logs_shown() else 3
+
+
 def _refine_focal(pycolmap, rec, num_threads: int) -> None:
     """One global bundle adjustment of ``rec`` that also refines its (single) focal, in place."""
     options = pycolmap.BundleAdjustmentOptions()
@@ -234,7 +242,7 @@ def _refine_focal(pycolmap, rec, num_threads: int) -> None:
     options.ceres.solver_options.num_threads = num_threads
     with quiet_native_logs():  # pycolmap's bundle_adjustment logs at INFO whatever minloglevel says
         pycolmap.bundle_adjustment(rec, options)
-    pycolmap.logging.minloglevel = 2  # and leaves the level at 0
+    pycolmap.logging.minloglevel = _colmap_log_level()  # and leaves the level at 0
 
 
 @dataclass(frozen=True)

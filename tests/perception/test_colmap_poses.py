@@ -248,3 +248,24 @@ def test_self_calibrated_poses_print_no_native_logs():
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.strip() == "True"
     assert res.stderr == "", res.stderr[-2000:]
+
+
+def test_a_failed_mapping_prints_no_native_error():
+    """Two frames a hair apart: COLMAP builds no model (and logs "Failed to create any sparse model" at
+    ERROR level); the caller gets `SfMError` with our message, the terminal (fd 2) nothing."""
+    script = (
+        "import sys\n"
+        f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+        "from test_colmap_poses import _scene\n"
+        "from handvla.perception.colmap_poses import ColmapPoses, SfMError\n"
+        "frames = _scene([0.0, 0.0005, 0.0], [0.0005, 0.0, 0.0], n=6)[0]\n"
+        "try:\n"
+        "    ColmapPoses()(frames, [None] * len(frames), None)\n"
+        "except SfMError as err:\n"
+        "    print(err)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != VERBOSE_ENV}
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "no reconstruction" in res.stdout, res.stdout
+    assert res.stderr == "", res.stderr[-2000:]
