@@ -37,6 +37,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -87,8 +88,6 @@ def read_pixels(image: TrueImage) -> np.ndarray:
     """The RGB ``(H, W, 3)`` uint8 pixels of ``image`` (one decoded frame when it is a video's)."""
     if image.frame is None:
         return np.asarray(load_image(image.path)[0])
-    import cv2
-
     capture = cv2.VideoCapture(str(image.path))
     capture.set(cv2.CAP_PROP_POS_FRAMES, image.frame)
     ok, frame = capture.read()
@@ -173,8 +172,6 @@ def vitra_examples(root: Path) -> list[TrueImage]:
 
 
 def vitra_clip(root: Path) -> list[TrueImage]:
-    import cv2
-
     video = root / f"{CLIP}.mp4"
     ref = read_episode(root / f"Ego4D_{CLIP}_ep_example.npy")
     capture = cv2.VideoCapture(str(video))
