@@ -119,15 +119,25 @@ def read_state_file(path: str | Path) -> HandStateFile:
     return parse_state_dict(raw, str(path))
 
 
+def _to_8bit(image: Image.Image) -> Image.Image:
+    """``image`` with 16-bit samples (Pillow's ``I;16*`` modes, and ``I``, which 16-bit greyscale PNGs
+    and TIFFs open as) brought to 8 bits, ``v -> round(v / 257)`` clipped to 0..255 (65535 -> 255).
+    Pillow's own ``convert("RGB")`` clips them at 255 instead, turning such an image white."""
+    if not (image.mode == "I" or image.mode.startswith("I;16")):
+        return image
+    values = np.asarray(image, dtype=np.float64)
+    return Image.fromarray(np.clip(np.rint(values / 257.0), 0, 255).astype(np.uint8), mode="L")
+
+
 def load_image(path: str | Path) -> tuple[Image.Image, tuple[int, int]]:
-    """The EXIF-transposed RGB image and its ``(width, height)`` as stored (before the transpose,
+    """The EXIF-transposed 8-bit RGB image and its ``(width, height)`` as stored (before the transpose,
     which the official FoV computation uses)."""
     path = Path(path)
     try:
         with Image.open(path) as image:
             raw_size = image.size
             image.load()
-            out = ImageOps.exif_transpose(image).convert("RGB")
+            out = _to_8bit(ImageOps.exif_transpose(image)).convert("RGB")
     except FileNotFoundError:
         raise ImageFileError(f"{path}: no such image") from None
     except (UnidentifiedImageError, OSError, ValueError) as err:

@@ -112,3 +112,21 @@ def test_mirrored_example_image_gives_the_stored_left_hand(tmp_path):
     assert root < 10.0 < unmirrored_root
     assert float(np.median(fingers)) < 10.0
     np.testing.assert_allclose(left[0].joints_cam[:, 0], -right[0].joints_cam[:, 0], atol=0.03)
+
+
+def test_16_bit_images_load_as_their_8_bit_values(tmp_path):
+    """A 16-bit greyscale PNG (Pillow mode ``I;16``) and a 32-bit integer TIFF (mode ``I``) load as the
+    8-bit RGB image of their values / 257, not clipped to white; 8-bit images are untouched."""
+    rng = np.random.default_rng(3)
+    grey8 = rng.integers(0, 256, (12, 16), dtype=np.uint8)
+    wide = grey8.astype(np.uint16) * 257  # 255 -> 65535
+    Image.fromarray(wide).save(tmp_path / "grey16.png")
+    Image.fromarray(wide.astype(np.int32)).save(tmp_path / "grey32.tif")
+    Image.fromarray(grey8).save(tmp_path / "grey8.png")
+    assert Image.open(tmp_path / "grey16.png").mode.startswith("I;16")
+    assert Image.open(tmp_path / "grey32.tif").mode == "I"
+    for name in ("grey16.png", "grey32.tif", "grey8.png"):
+        image, size = load_image(tmp_path / name)
+        pixels = np.asarray(image)
+        assert image.mode == "RGB" and size == (16, 12), name
+        np.testing.assert_array_equal(pixels, np.repeat(grey8[..., None], 3, axis=2), err_msg=name)
