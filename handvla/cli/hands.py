@@ -32,11 +32,17 @@ def hands(
     from handvla.inference.image_hands import label_hand_image
     from handvla.perception.intrinsics import load_intrinsics_file
     from handvla.perception.mediapipe_hands import HandModelError
+    from handvla.perception.single_image import check_fov
 
     apply_verbose(verbose)
     with clean_errors():
         if fov_deg is not None and intrinsics is not None:
             raise ValueError("give --fov-deg or --intrinsics, not both")
+        if fov_deg is not None:  # checked once, before any image: a bad value would fail every one of them
+            try:
+                check_fov(fov_deg)
+            except ValueError as err:
+                raise ValueError(f"--fov-deg: {err}") from None
         camera = None if intrinsics is None else load_intrinsics_file(intrinsics)
     stems: dict[str, Path] = {}
     failed = 0

@@ -28,6 +28,14 @@ def test_fov_and_intrinsics_together_are_refused(tmp_path):
     assert result.exit_code == 2 and "not both" in result.output
 
 
+@pytest.mark.parametrize("fov", ["0", "200"])
+def test_a_fov_outside_its_range_is_refused_before_any_image(tmp_path, fov):
+    out = tmp_path / "out"
+    result = _invoke(str(tmp_path / "a.png"), "--out", str(out), "--fov-deg", fov)
+    assert result.exit_code == 2 and "(1, 179)" in result.output and "a.png" not in result.output
+    assert not out.exists()
+
+
 @needs_model
 def test_unreadable_image_is_reported_and_the_others_are_done(tmp_path):
     good = tmp_path / "plain.png"
