@@ -91,6 +91,7 @@ def process(
             vlm_config,
         )
         chosen = estimator_choices(intrinsics, hands, poses, estimators, mano)
+        _check_intrinsics_file(chosen["intrinsics"])
         settings = ProcessSettings(
             intrinsics=chosen["intrinsics"],
             hands=chosen["hands"],
@@ -119,6 +120,16 @@ def process(
     typer.echo(f"dataset: {out} (manifest {out / 'manifest.jsonl'})")
     if failed:
         raise typer.Exit(EXIT_INVALID)
+
+
+def _check_intrinsics_file(intrinsics: str | None) -> None:
+    """Read a plain intrinsics file once, before any video: a bad one would fail each of them with the
+    same message. Templates (``{stem}`` ...) and estimator specs (``moge:FILE`` ...) are read per video."""
+    from handvla.perception.estimators import names_estimator
+    from handvla.perception.intrinsics import load_intrinsics_file
+
+    if intrinsics is not None and "{" not in intrinsics and not names_estimator("intrinsics", intrinsics):
+        load_intrinsics_file(Path(intrinsics).expanduser())
 
 
 def demo(

@@ -442,7 +442,8 @@ def build_estimator(stage: str, text: str, settings: EstimatorSettings) -> Any:
     return estimator
 
 
-def _is_spec(stage: str, text: str) -> bool:
+def names_estimator(stage: str, text: str) -> bool:
+    """Whether ``text`` is a spec ``NAME:ARGUMENT`` of a registered estimator of ``stage``."""
     name, sep, _ = text.partition(":")
     return bool(sep) and (stage, name) in registered_estimators()
 
@@ -465,7 +466,7 @@ def build_estimators(
     if settings.mano is not None:
         settings = dataclasses.replace(settings, mano=expand_template(str(settings.mano), video))
     intr = settings.intrinsics
-    if isinstance(intr, str) and _is_spec("intrinsics", expand_template(intr, video)):
+    if isinstance(intr, str) and names_estimator("intrinsics", expand_template(intr, video)):
         intrinsics = build_estimator("intrinsics", expand_template(intr, video), settings)
     elif (
         intr is None

@@ -211,6 +211,20 @@ def test_process_cli(tmp_path):
     assert "pending" in result.output and "v: done" in result.output
 
 
+def test_a_bad_intrinsics_file_is_refused_before_any_video(tmp_path):
+    """A plain --intrinsics file is read once up front: a bad one exits 2 with its name and problem,
+    and no dataset is started."""
+    video = _video(tmp_path / "v.mp4")
+    bad = tmp_path / "K.json"
+    bad.write_text(json.dumps([[1.0, 0.0], [0.0, 1.0]]))
+    out = tmp_path / "ds"
+    for spec in (str(bad), str(tmp_path / "missing.json")):
+        result = CliRunner().invoke(app, ["process", str(video), "--out", str(out), "--intrinsics", spec])
+        assert result.exit_code == 2, result.output
+        assert spec.rsplit("/", 1)[-1] in result.output and "v: " not in result.output
+        assert not out.exists()
+
+
 def test_process_refuses_bad_input(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such video"):
         process([tmp_path / "missing.mp4"], tmp_path / "ds", progress=False)
