@@ -232,40 +232,40 @@ def test_degenerate_inputs_are_refused_not_raised():
         ColmapPoses()(frames, [covered] * len(frames), None)
 
 
-def test_self_calibrated_poses_print_no_native_logs():
-    """COLMAP's mapping and the focal's bundle adjustment write nothing to the terminal (fd 2)."""
+def _run_quietly(body: str) -> str:
+    """Run ``body`` in a fresh Python (``_scene``, `ColmapPoses` and `SfMError` imported, native logs
+    not shown) and return its stdout, checking that it exits 0 and writes nothing to fd 2."""
     script = (
-        "import numpy as np, sys\n"
+        "import sys\n"
         f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
         "from test_colmap_poses import _scene\n"
-        "from handvla.perception.colmap_poses import ColmapPoses\n"
-        "frames = _scene([0.01, 0.03, 0.0], [0.04, 0.01, 0.02], n=10)[0]\n"
-        "poses = ColmapPoses()(frames, [None] * len(frames), None)\n"
-        "print(poses.focal is not None and 'focal_pairs' in poses.info)\n"
+        "from handvla.perception.colmap_poses import ColmapPoses, SfMError\n" + body
     )
     env = {k: v for k, v in os.environ.items() if k != VERBOSE_ENV}
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
-    assert res.stdout.strip() == "True"
     assert res.stderr == "", res.stderr[-2000:]
+    return res.stdout
+
+
+def test_self_calibrated_poses_print_no_native_logs():
+    """COLMAP's mapping and the focal's bundle adjustment write nothing to the terminal (fd 2)."""
+    out = _run_quietly(
+        "frames = _scene([0.01, 0.03, 0.0], [0.04, 0.01, 0.02], n=10)[0]\n"
+        "poses = ColmapPoses()(frames, [None] * len(frames), None)\n"
+        "print(poses.focal is not None and 'focal_pairs' in poses.info)\n"
+    )
+    assert out.strip() == "True"
 
 
 def test_a_failed_mapping_prints_no_native_error():
     """Two frames a hair apart: COLMAP builds no model (and logs "Failed to create any sparse model" at
     ERROR level); the caller gets `SfMError` with our message, the terminal (fd 2) nothing."""
-    script = (
-        "import sys\n"
-        f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
-        "from test_colmap_poses import _scene\n"
-        "from handvla.perception.colmap_poses import ColmapPoses, SfMError\n"
+    out = _run_quietly(
         "frames = _scene([0.0, 0.0005, 0.0], [0.0005, 0.0, 0.0], n=6)[0]\n"
         "try:\n"
         "    ColmapPoses()(frames, [None] * len(frames), None)\n"
         "except SfMError as err:\n"
         "    print(err)\n"
     )
-    env = {k: v for k, v in os.environ.items() if k != VERBOSE_ENV}
-    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
-    assert res.returncode == 0, res.stderr[-2000:]
-    assert "no reconstruction" in res.stdout, res.stdout
-    assert res.stderr == "", res.stderr[-2000:]
+    assert "no reconstruction" in out, out
