@@ -27,6 +27,7 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from handvla.perception.mediapipe_hands import HandModelError, hand_landmarker_model
@@ -128,8 +129,6 @@ class LandmarkNet:
         """Read the hand in ``crop`` of an RGB ``(H, W, 3)`` uint8 image; with ``mirror`` the crop is
         flipped left-right before the network sees it (its outputs are flipped back, and ``right`` is
         then the probability the network gives a right hand in the mirrored view)."""
-        import cv2
-
         pixels = cv2.warpAffine(
             image_rgb, crop.to_input(), (INPUT_SIZE, INPUT_SIZE), flags=cv2.INTER_LINEAR, borderValue=0
         )
