@@ -37,7 +37,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -47,6 +46,7 @@ from handvla.geometry import geodesic_angle, intrinsics_from_fov, intrinsics_mat
 from handvla.inference.state_file import load_image
 from handvla.perception.hand3d import default_skeleton
 from handvla.perception.single_image import DEFAULT_FOV_X_DEG, ImageHand, estimate_hands
+from handvla.video.reader import VideoReader
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 CHECK_JOINTS = (0, 5, 9, 13, 17)  # wrist and the four finger MCPs (OpenPose order)
@@ -88,13 +88,8 @@ def read_pixels(image: TrueImage) -> np.ndarray:
     """The RGB ``(H, W, 3)`` uint8 pixels of ``image`` (one decoded frame when it is a video's)."""
     if image.frame is None:
         return np.asarray(load_image(image.path)[0])
-    capture = cv2.VideoCapture(str(image.path))
-    capture.set(cv2.CAP_PROP_POS_FRAMES, image.frame)
-    ok, frame = capture.read()
-    capture.release()
-    if not ok:
-        raise SystemExit(f"{image.path}: cannot read frame {image.frame}")
-    return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+    with VideoReader(image.path) as video:
+        return video.frame(image.frame)
 
 
 def _points_box(points: np.ndarray) -> np.ndarray:
@@ -174,9 +169,8 @@ def vitra_examples(root: Path) -> list[TrueImage]:
 def vitra_clip(root: Path) -> list[TrueImage]:
     video = root / f"{CLIP}.mp4"
     ref = read_episode(root / f"Ego4D_{CLIP}_ep_example.npy")
-    capture = cv2.VideoCapture(str(video))
-    width = capture.get(cv2.CAP_PROP_FRAME_WIDTH)
-    capture.release()
+    with VideoReader(video) as reader:
+        width = reader.width
     K = ref.intrinsics.copy()
     K[:2] *= width / (2.0 * ref.intrinsics[0, 2])  # the annotation's intrinsics are for the original size
     out = []

@@ -13,6 +13,7 @@ from test_single_image import shared_file  # noqa: F401 - the fixture
 
 from handvla.perception.hand_search import MIN_HAND_PX, scan_crops, scan_hands, search_hands
 from handvla.perception.landmark_net import CROP_SCALE, INPUT_SIZE, Crop, LandmarkNet, aligned_crop
+from handvla.video.reader import VideoReader
 
 
 def test_crop_maps_image_to_input_and_back():
@@ -113,12 +114,10 @@ def test_scan_finds_a_fist_the_palm_detector_misses(shared_file):  # noqa: F811
 def test_no_tiny_hands_on_the_example_clip(shared_file):  # noqa: F811
     """Frames 0 and 24 of the VITRA example clip: one right hand each (the tiles once read a 14-px blob
     on the table edge as a second hand); nothing found is smaller than `MIN_HAND_PX`."""
-    capture = cv2.VideoCapture(str(shared_file("vitra_example/03cc49c3-a7d1-445b-9a2a-545c4fae6843.mp4")))
-    for index in (0, 24):
-        capture.set(cv2.CAP_PROP_POS_FRAMES, index)
-        ok, frame = capture.read()
-        assert ok
-        hands = search_hands(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+    with VideoReader(shared_file("vitra_example/03cc49c3-a7d1-445b-9a2a-545c4fae6843.mp4")) as video:
+        frames = video.frames([0, 24])
+    for frame in frames:
+        hands = search_hands(frame)
         assert [hand.side for hand in hands] == ["right"]
         assert all(np.ptp(hand.keypoints_2d, axis=0).max() >= MIN_HAND_PX for hand in hands)
 
@@ -128,12 +127,10 @@ def test_no_hands_on_the_kitchen_sink(shared_file):  # noqa: F811
     """Frames 104 and 112 of the HaWoR kitchen clip at 960x540: the tiles find hand-like candidates on the
     steel sink (upper right, away from both hands), which the landmarker re-detects with an agreeing side
     and the landmark network does not settle on; no hand may be kept there."""
-    capture = cv2.VideoCapture(str(shared_file("hawor_kitchen/video_0.mp4")))
-    for index in (104, 112):
-        capture.set(cv2.CAP_PROP_POS_FRAMES, index)
-        ok, frame = capture.read()
-        assert ok
-        hands = search_hands(cv2.cvtColor(cv2.resize(frame, (960, 540)), cv2.COLOR_BGR2RGB))
+    with VideoReader(shared_file("hawor_kitchen/video_0.mp4")) as video:
+        frames = video.frames([104, 112])
+    for index, frame in zip((104, 112), frames, strict=True):
+        hands = search_hands(cv2.resize(frame, (960, 540)))
         assert hands, index
         for hand in hands:  # the sink: x > 700 px above y = 380 px in frame 104, x > 880 px in frame 112
             wrist = hand.keypoints_2d[0]
