@@ -37,7 +37,20 @@ it is given a crop that holds the hand. `search_hands` therefore runs, on one RG
    the most self-consistent first, become hands when they overlap no hand kept so far (nor are a piece of
    one) and when the same crop mirrored is read as a hand too (presence at least `SCAN_PRESENCE`) of the
    mirrored side (voted probability at least `VERIFY_SIDE_SCORE`).
-6. **Size**: a hand whose keypoint box is under `MIN_HAND_PX` on its longer side is dropped wherever it
+6. **Partner**, when some but fewer than `ENOUGH_HANDS` hands are kept: hands clasped, interlocked or
+   folded into each other hide the second hand from the palm detector, and the upright crops of steps 2
+   and 5 frame both at once, which the network reads as the hand already found. The other hand of such a
+   pair points another way, so the network reads `partner_crops` of each kept hand (its aligned crop,
+   `PARTNER_CROP` times larger, turned by each of `PARTNER_TURNS`), follows every present reading to a
+   settled hand as in step 5, and keeps the most self-consistent one that is a partner (`is_partner`)
+   and whose mirrored crop agrees on its side (as in step 5). A partner is of the other side, not a
+   piece of a kept hand, and has both its wrist and the centre of its palm (wrist and four MCPs) at
+   least `PARTNER_APART` times the kept hand's size from those of every kept hand: a re-read of the kept
+   hand under the other label keeps one of the two where it was (its wrist when the fingers are
+   renamed, its palm when the wrist slides up the forearm), while two hands have two palms and the
+   wrists of a clasp sit on either side of it. A partner may overlap the kept hand: that is what the
+   other steps' overlap rule cannot let through.
+7. **Size**: a hand whose keypoint box is under `MIN_HAND_PX` on its longer side is dropped wherever it
    was found (before it can count towards `ENOUGH_HANDS`): the zoomed tiles make the detector fire on
    blobs of a few pixels, and a hand that small gives no usable keypoints anyway.
 
@@ -47,7 +60,8 @@ full frame finds enough hands; otherwise 2 + 2 rotations + the tiles (``ceil`` o
 scale along each side, about 3x3 + 2x2 on a 4:3 image) + 2 per merged candidate (and `REFINE_STEPS` +
 2 network passes per re-detected one), then the scan: one
 landmark-network pass per scan window, `REFINE_STEPS` + 2 per window that holds a hand, one per mirror
-check (a network pass costs a fraction of a landmarker call: no palm detection).
+check (a network pass costs a fraction of a landmarker call: no palm detection), and for the partner
+search, per kept hand, one pass per turn and `REFINE_STEPS` + 2 per turn that holds a hand.
 """
 
 from __future__ import annotations
@@ -75,6 +89,10 @@ SCAN_PRESENCE = 0.5
 ACCEPT_PRESENCE = 0.9
 REFINE_STEPS = 4
 MIN_HAND_PX = 24.0
+PARTNER_TURNS = (90.0, 180.0, 270.0)
+PARTNER_CROP = 1.5
+PARTNER_APART = 0.75
+PALM_JOINTS = (0, 5, 9, 13, 17)  # wrist and the four finger MCPs (OpenPose order)
 
 
 def _unrotated(obs: HandObservation, quarter_turns: int, size: tuple[int, int]) -> HandObservation:
@@ -218,6 +236,47 @@ def _scan(net: LandmarkNet, image: np.ndarray, hands: list[HandObservation]) -> 
     return found
 
 
+def partner_crops(hand: HandObservation) -> list[Crop]:
+    """The crops where the partner of ``hand`` is looked for (module docstring, step 6): its aligned crop
+    `PARTNER_CROP` times larger, turned by each of `PARTNER_TURNS` degrees."""
+    base = aligned_crop(hand.keypoints_2d)
+    return [
+        Crop(base.center, base.side * PARTNER_CROP, base.angle + np.radians(turn)) for turn in PARTNER_TURNS
+    ]
+
+
+def is_partner(side: str, points: np.ndarray, hand: HandObservation, hands: list[HandObservation]) -> bool:
+    """Whether a reading of ``side`` at keypoints ``points`` ``(21, 2)`` px may be the other hand of a pair
+    with ``hand``, given all the ``hands`` kept (module docstring, step 6)."""
+    if side == hand.side or _part_of(points, hands):
+        return False
+    reach = PARTNER_APART * _hand_side(hand)
+    palm = points[list(PALM_JOINTS)].mean(axis=0)
+    return all(
+        np.linalg.norm(points[0] - h.keypoints_2d[0]) >= reach
+        and np.linalg.norm(palm - h.keypoints_2d[list(PALM_JOINTS)].mean(axis=0)) >= reach
+        for h in hands
+    )
+
+
+def _partner(net: LandmarkNet, image: np.ndarray, hands: list[HandObservation]) -> HandObservation | None:
+    """The partner of one of ``hands`` (module docstring, step 6), or None."""
+    settled: list[tuple[NetHand, float, HandObservation]] = []
+    for hand in hands:
+        for crop in partner_crops(hand):
+            reading = net(image, crop)
+            if reading.presence >= SCAN_PRESENCE and (result := _settled(net, image, reading)) is not None:
+                settled.append((*result, hand))
+    for reading, _, hand in sorted(settled, key=lambda triple: triple[1]):
+        side = "right" if reading.right >= 0.5 else "left"
+        if not is_partner(side, reading.keypoints_2d, hand, hands):
+            continue
+        found = _net_hand(net, image, reading)
+        if found is not None and found.side == side:
+            return found
+    return None
+
+
 def search_hands(
     image_rgb: np.ndarray, model_path: str | Path | None = None, confidence: float = 0.3
 ) -> list[HandObservation]:
@@ -264,6 +323,10 @@ def search_hands(
     hands = [hand for hand in hands if _hand_side(hand) >= MIN_HAND_PX]  # a verified re-read may shrink
     if len(hands) < ENOUGH_HANDS:
         hands += [hand for hand in _scan(net, image, hands) if _hand_side(hand) >= MIN_HAND_PX]
+    if 0 < len(hands) < ENOUGH_HANDS:
+        partner = _partner(net, image, hands)
+        if partner is not None and _hand_side(partner) >= MIN_HAND_PX:
+            hands.append(partner)
     return hands
 
 

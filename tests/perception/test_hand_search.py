@@ -1,12 +1,22 @@
 """The multi-pass single-image hand search: tile layout, the rotation mapping back to the image, the
-piece-of-a-hand rule, and no invented hands on images without hands."""
+piece-of-a-hand rule, the partner rule and crops, and no invented hands on images without hands."""
 
 from __future__ import annotations
 
 import numpy as np
 from hand_model import needs_model
 
-from handvla.perception.hand_search import _part_of, _unrotated, search_hands, tile_windows
+from handvla.perception.hand_search import (
+    PARTNER_CROP,
+    PARTNER_TURNS,
+    _part_of,
+    _unrotated,
+    is_partner,
+    partner_crops,
+    search_hands,
+    tile_windows,
+)
+from handvla.perception.landmark_net import aligned_crop
 from handvla.perception.protocols import HandObservation
 
 
@@ -56,6 +66,41 @@ def test_a_small_hand_inside_a_kept_hand_is_a_piece_of_it():
     assert _part_of(fingertip.keypoints_2d, [big])
     assert not _part_of(twin.keypoints_2d, [big])
     assert not _part_of(apart.keypoints_2d, [big])
+
+
+def _open_hand(wrist: tuple[float, float], side: str, length: float = 100.0) -> HandObservation:
+    """21 keypoints of a flat hand pointing up from ``wrist``: five fingers of four joints each."""
+    points = [wrist]
+    for finger in range(5):
+        x = wrist[0] + (finger - 2) * 0.2 * length
+        points += [(x, wrist[1] - length * (0.4 + 0.15 * k)) for k in range(4)]
+    return _hand(np.array(points), side)
+
+
+def test_a_partner_is_the_other_side_with_its_own_wrist():
+    kept = _open_hand((100.0, 300.0), "left")
+    clasped = _open_hand((170.0, 260.0), "right")  # overlapping, wrist and palm 0.95 hand sizes away
+    relabelled = _open_hand((100.0, 365.0), "right")  # the kept hand read again, wrist down the forearm
+    relabelled.keypoints_2d[1:] = kept.keypoints_2d[1:] + [5.0, 0.0]  # ... with its fingers where they were
+    renamed = _open_hand((100.0, 300.0), "right")  # the kept hand read again, fingers moved, wrist kept
+    renamed.keypoints_2d[1:] += [80.0, 0.0]
+    finger = _open_hand((75.0, 250.0), "right", length=30.0)  # small, inside the kept hand
+    assert is_partner("right", clasped.keypoints_2d, kept, [kept])
+    assert not is_partner("left", clasped.keypoints_2d, kept, [kept])
+    assert not is_partner("right", relabelled.keypoints_2d, kept, [kept])
+    assert not is_partner("right", renamed.keypoints_2d, kept, [kept])
+    assert not is_partner("right", finger.keypoints_2d, kept, [kept])
+
+
+def test_partner_crops_turn_the_kept_hands_crop_about_its_centre():
+    hand = _open_hand((100.0, 300.0), "left")
+    base = aligned_crop(hand.keypoints_2d)
+    crops = partner_crops(hand)
+    assert len(crops) == len(PARTNER_TURNS)
+    for crop, turn in zip(crops, PARTNER_TURNS, strict=True):
+        assert crop.center == base.center
+        assert np.isclose(crop.side, PARTNER_CROP * base.side)
+        assert np.isclose(np.degrees(crop.angle - base.angle), turn)
 
 
 @needs_model

@@ -90,24 +90,51 @@ def test_scan_finds_a_fist_the_palm_detector_misses(shared_file):  # noqa: F811
     one right hand whose wrist and MCPs lie on the annotated hand."""
     from handvla.perception.mediapipe_hands import detect_hands
 
-    root = shared_file("hand_images/interhand2.6m/test_interhand2.6m_data.json").parent
-    info = next(i for i in json.loads((root / "test_interhand2.6m_data.json").read_text())["images"]
-                if i["file_name"] == "image2017.jpg")  # fmt: skip
-    camera = json.loads((root / "test_interhand2.6m_camera.json").read_text())[str(info["capture"])]
-    cam = info["camera"]
-    joints = json.loads((root / "test_interhand2.6m_joint_3d.json").read_text())
-    world = np.asarray(joints[str(info["capture"])][str(info["frame_idx"])]["world_coord"])[:21]  # right
-    in_cam = (world - np.asarray(camera["campos"][cam])) @ np.asarray(camera["camrot"][cam]).T
-    true = in_cam[:, :2] / in_cam[:, 2:] * camera["focal"][cam] + camera["princpt"][cam]
-    centre, half = (true.min(0) + true.max(0)) / 2, np.ptp(true, axis=0) / 2 * 1.25
-    image = cv2.cvtColor(cv2.imread(str(root / "image2017.jpg")), cv2.COLOR_BGR2RGB)
+    image, true = _interhand(shared_file, "image2017.jpg")
     assert detect_hands(image) == []
     found = scan_hands(image, [])
     assert [hand.side for hand in found] == ["right"]
     assert [hand.side for hand in search_hands(image)] == ["right"]
-    wrist_mcps = found[0].keypoints_2d[[0, 5, 9, 13, 17]]
-    assert (np.abs(wrist_mcps - centre) <= half).all(), (wrist_mcps, centre, half)
+    assert _on(found[0], true["right"])
     assert found[0].score > 0.8
+
+
+@needs_model
+def test_partner_search_finds_the_other_hand_of_a_clasp(shared_file):  # noqa: F811
+    """InterHand2.6M's clasped hands (image69148.jpg): every earlier step finds only the left hand, and
+    its boxes overlap the right hand's by an IoU near 0.6; the partner search adds the right hand, on the
+    annotated one, and nothing else."""
+    from handvla.perception.hand_search import _partner
+
+    image, true = _interhand(shared_file, "image69148.jpg")
+    found = search_hands(image)
+    assert sorted(hand.side for hand in found) == ["left", "right"]
+    for hand in found:
+        assert _on(hand, true[hand.side]), hand.side
+    left = [hand for hand in found if hand.side == "left"]
+    partner = _partner(LandmarkNet(), image, left)
+    assert partner is not None and partner.side == "right" and _on(partner, true["right"])
+
+
+def _interhand(read_shared, name: str) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """An InterHand2.6M dev image (RGB) and its annotated hands' 2D joints ``(21, 2)`` px by side."""
+    root = read_shared("hand_images/interhand2.6m/test_interhand2.6m_data.json").parent
+    info = next(i for i in json.loads((root / "test_interhand2.6m_data.json").read_text())["images"]
+                if i["file_name"] == name)  # fmt: skip
+    camera = json.loads((root / "test_interhand2.6m_camera.json").read_text())[str(info["capture"])]
+    cam = info["camera"]
+    joints = json.loads((root / "test_interhand2.6m_joint_3d.json").read_text())
+    world = np.asarray(joints[str(info["capture"])][str(info["frame_idx"])]["world_coord"])
+    in_cam = (world - np.asarray(camera["campos"][cam])) @ np.asarray(camera["camrot"][cam]).T
+    uv = in_cam[:, :2] / in_cam[:, 2:] * camera["focal"][cam] + camera["princpt"][cam]
+    image = cv2.cvtColor(cv2.imread(str(root / name)), cv2.COLOR_BGR2RGB)
+    return image, {"right": uv[:21], "left": uv[21:42]}  # right joints 0-20, left 21-41
+
+
+def _on(hand, true: np.ndarray) -> bool:
+    """Whether ``hand``'s wrist and MCPs lie inside the box of ``true`` ``(21, 2)`` grown by 25 %."""
+    centre, half = (true.min(0) + true.max(0)) / 2, np.ptp(true, axis=0) / 2 * 1.25
+    return bool((np.abs(hand.keypoints_2d[[0, 5, 9, 13, 17]] - centre) <= half).all())
 
 
 @needs_model
