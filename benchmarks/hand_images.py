@@ -15,7 +15,9 @@ Runs the path of ``handvla hands`` (`handvla.perception.single_image.estimate_ha
   spray bottle), each as a single image, against the official annotation: its camera-space right-hand
   joints projected with its intrinsics scaled to the clip's width give the 2D keypoints and the wrist
   depth, its camera-space wrist rotation the rotation (HaWoR's labels, not motion capture: no
-  root-relative figure); the annotation has no left hand, so any left hand found is a false hand.
+  root-relative figure); the annotation has no left hand, so any left hand found is a false hand;
+* ``mosaics``: the dev images above, four at a time, letterboxed into the cells of a 2x2 mosaic with
+  their annotations (2D figures only): images with three to five hands, which must all be found.
 
 Per annotated hand: **detected** when a found hand's 2D wrist and four finger MCPs (keypoints 0, 5, 9,
 13, 17) all lie inside the box of the annotated keypoints (COCO sources: the annotated bbox) grown by
@@ -25,18 +27,20 @@ distance among the pairs that pass). Of the detected: **side** correct (where th
 the box area), and with the true ``K``: **root-relative** 21-joint error (mm, no rotation alignment) and
 **wrist depth** error (% of the true depth). VITRA: **wrist rotation** error (degrees, stored
 convention). A found hand paired with no annotated hand is a **false hand**. Figures are medians over
-hands per source; the line ``all`` pools the single images (the dev set), and the clip's frames follow
-on a line of their own.
+hands per source; the line ``all`` pools the single images (the dev set); the mosaics and the clip's
+frames follow on lines of their own.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -52,7 +56,8 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 CHECK_JOINTS = (0, 5, 9, 13, 17)  # wrist and the four finger MCPs (OpenPose order)
 BOX_GROWTH = 1.25
 SOURCES = ("interhand2.6m", "freihand", "onehand10k", "vitra_example")  # the dev set, pooled in "all"
-EXTRA_SOURCES = ("vitra_clip",)  # reported after the pooled line, on their own
+EXTRA_SOURCES = ("mosaics", "vitra_clip")  # reported after the pooled line, on their own
+GRID_CELL = 320  # px, the side of one image's square in a mosaic
 CLIP = "03cc49c3-a7d1-445b-9a2a-545c4fae6843"
 
 
@@ -78,14 +83,25 @@ class TrueImage:
     hands: list[TrueHand] = field(default_factory=list)
     joints_3d: bool = False  # whether the root-relative joint error is meaningful
     frame: int | None = None  # ``path`` is a video and this its frame
+    cells: tuple[tuple[TrueImage, float, float, float], ...] = ()  # a mosaic: (image, scale, x0, y0)
 
     @property
     def name(self) -> str:
+        if self.cells:
+            return "+".join(cell.name for cell, *_ in self.cells)
         return self.path.name if self.frame is None else f"{self.path.name}#{self.frame}"
 
 
 def read_pixels(image: TrueImage) -> np.ndarray:
     """The RGB ``(H, W, 3)`` uint8 pixels of ``image`` (one decoded frame when it is a video's)."""
+    if image.cells:
+        mosaic = np.zeros((2 * GRID_CELL, 2 * GRID_CELL, 3), dtype=np.uint8)
+        for cell, scale, x0, y0 in image.cells:
+            pixels = read_pixels(cell)
+            h, w = (round(n * scale) for n in pixels.shape[:2])
+            resized = cv2.resize(pixels, (w, h), interpolation=cv2.INTER_AREA)
+            mosaic[int(y0) : int(y0) + h, int(x0) : int(x0) + w] = resized
+        return mosaic
     if image.frame is None:
         return np.asarray(load_image(image.path)[0])
     with VideoReader(image.path) as video:
@@ -185,6 +201,35 @@ def vitra_clip(root: Path) -> list[TrueImage]:
     return out
 
 
+def mosaics(images: list[TrueImage]) -> list[TrueImage]:
+    """The dev images four at a time (the sources taken in turn), each letterboxed into a `GRID_CELL`
+    square of a 2x2 mosaic, with their annotated hands moved there; no camera (the default FoV) and 2D
+    figures only, since the cells' cameras differ. Images with three or four hands, which the search
+    must all find."""
+    by_source = [[im for im in images if im.source == source] for source in SOURCES]
+    order = [im for group in itertools.zip_longest(*by_source) for im in group if im is not None]
+    out = []
+    for first in range(0, len(order), 4):
+        cells, hands = [], []
+        for k, image in enumerate(order[first : first + 4]):
+            w, h = _size(image)
+            scale = GRID_CELL / max(w, h)
+            x0 = (k % 2) * GRID_CELL + (GRID_CELL - round(w * scale)) // 2
+            y0 = (k // 2) * GRID_CELL + (GRID_CELL - round(h * scale)) // 2
+            cells.append((image, scale, float(x0), float(y0)))
+            for true in image.hands:
+                uv = true.keypoints_2d * scale + [x0, y0]
+                box = true.box * scale + [x0, y0, x0, y0]
+                hands.append(TrueHand(uv, true.visible, box, true.side))
+        out.append(TrueImage("mosaics", cells[0][0].path, None, hands, cells=tuple(cells)))
+    return out
+
+
+def _size(image: TrueImage) -> tuple[int, int]:
+    """``(width, height)`` of a still image as read (after the EXIF transpose)."""
+    return load_image(image.path)[0].size
+
+
 def load_sources(data: Path) -> list[TrueImage]:
     images = []
     hand_images = data / "hand_images"
@@ -196,6 +241,7 @@ def load_sources(data: Path) -> list[TrueImage]:
         images += coco(hand_images / "onehand10k", "test_onehand10k.json", "onehand10k", None)
     if (data / "vitra_example" / "images").is_dir():
         images += vitra_examples(data / "vitra_example" / "images")
+    images += mosaics(images)
     if (data / "vitra_example" / f"{CLIP}.mp4").is_file():
         images += vitra_clip(data / "vitra_example")
     return images

@@ -4,15 +4,22 @@ MediaPipe's palm detector sees the whole image at 192x192; it misses hands that 
 hands that hold things, fists, and hands cut by the border. Its landmark model is much more robust once
 it is given a crop that holds the hand. `search_hands` therefore runs, on one RGB image:
 
-1. **the full frame** (and its mirror image for the side vote, `handvla.perception.handedness`). When
-   this finds `ENOUGH_HANDS` hands the search stops there: the cost is then that of `detect_hands`.
-2. Otherwise **extra passes**, each one landmarker call: the mirror image (when the full frame found
+1. **the full frame** (and its mirror image for the side vote, `handvla.perception.handedness`), up to
+   `MAX_HANDS` hands per landmarker call (here and in every pass). The landmarker may report one hand
+   two or three times, under either label, when it holds several hands: its hands are made distinct by
+   the merge rule of step 3, the most confident kept. The search goes on whatever this finds: a third
+   hand, or a small one, is only found by the passes that follow.
+2. **Extra passes**, each one landmarker call: the mirror image (when the full frame found
    nothing, so it was not run yet), the two 90° rotations (hands entering from the bottom or the sides
    of egocentric views are then upright), and overlapping square tiles at `TILE_SCALES` of the short
    side with `TILE_OVERLAP` (zoomed in: a small or partly hidden hand fills more of the detector's
    input). Every hand found is mapped back to the image's pixels.
-3. **Merge**: candidates whose keypoint boxes overlap (IoU >= `MERGE_IOU`) are one hand; a candidate
-   overlapping a full-frame hand is that hand.
+3. **Merge**: two readings are one hand when their keypoint boxes overlap (IoU >= `MERGE_IOU`) or when
+   the wrist or the palm centre (wrist and four MCPs) of one lies within `SAME_HAND` times the other's
+   size of the other's (a hand read again under the other label, shifted along its forearm or with its
+   fingers renamed, can overlap its first reading less than that IoU; two hands cannot share a wrist
+   or a palm). Candidates are merged, the most confident kept; a candidate that is a hand already kept
+   is that hand.
 4. **Verify** each new hand with the landmark model itself: a square crop centred on its keypoint box,
    `VERIFY_CROP` times the box's longer side, is searched again (and its mirror image, for the side
    vote). The hand is kept when a hand is found there whose box overlaps the candidate's
@@ -27,7 +34,7 @@ it is given a crop that holds the hand. `search_hands` therefore runs, on one RG
    size: a finger read as a small hand). This is what keeps the extra passes from inventing hands, and
    why they may look for candidates at a lower confidence (`CANDIDATE_CONFIDENCE`) than the one the
    full frame and the verification use.
-5. **Landmark scan**, when fewer than `ENOUGH_HANDS` hands are kept: the palm detector never fires on
+5. **Landmark scan**: the palm detector never fires on
    some hands (fists, hands side on), which the landmark network reads well once a crop frames them
    (`handvla.perception.landmark_net`). The network reads `scan_crops` (the whole image and the tiles,
    upright); a window whose presence is at least `SCAN_PRESENCE` is re-read `REFINE_STEPS` + 1 times,
@@ -37,7 +44,7 @@ it is given a crop that holds the hand. `search_hands` therefore runs, on one RG
    the most self-consistent first, become hands when they overlap no hand kept so far (nor are a piece of
    one) and when the same crop mirrored is read as a hand too (presence at least `SCAN_PRESENCE`) of the
    mirrored side (voted probability at least `VERIFY_SIDE_SCORE`).
-6. **Partner**, when some but fewer than `ENOUGH_HANDS` hands are kept: hands clasped, interlocked or
+6. **Partner**, when exactly one hand is kept: hands clasped, interlocked or
    folded into each other hide the second hand from the palm detector, and the upright crops of steps 2
    and 5 frame both at once, which the network reads as the hand already found. The other hand of such a
    pair points another way, so the network reads `partner_crops` of each kept hand (its aligned crop,
@@ -51,12 +58,13 @@ it is given a crop that holds the hand. `search_hands` therefore runs, on one RG
    wrists of a clasp sit on either side of it. A partner may overlap the kept hand: that is what the
    other steps' overlap rule cannot let through.
 7. **Size**: a hand whose keypoint box is under `MIN_HAND_PX` on its longer side is dropped wherever it
-   was found (before it can count towards `ENOUGH_HANDS`): the zoomed tiles make the detector fire on
+   was found (before it can block another reading): the zoomed tiles make the detector fire on
    blobs of a few pixels, and a hand that small gives no usable keypoints anyway.
 
 Cost per image, in landmarker calls (each one palm detection plus one landmark pass per hand, about as
-fast as a full-frame call on these input sizes, since MediaPipe resizes every input): 1-2 when the
-full frame finds enough hands; otherwise 2 + 2 rotations + the tiles (``ceil`` of the tile count per
+fast as a full-frame call on these input sizes, since MediaPipe resizes every input): 2 for the full
+frame and its mirror image, 1 more for the mirror image at candidate confidence when those found
+nothing, 2 rotations, the tiles (``ceil`` of the tile count per
 scale along each side, about 3x3 + 2x2 on a 4:3 image) + 2 per merged candidate (and `REFINE_STEPS` +
 2 network passes per re-detected one), then the scan: one
 landmark-network pass per scan window, `REFINE_STEPS` + 2 per window that holds a hand, one per mirror
@@ -67,6 +75,7 @@ search, per kept hand, one pass per turn and `REFINE_STEPS` + 2 per turn that ho
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -77,7 +86,8 @@ from handvla.perception.landmark_net import Crop, LandmarkNet, NetHand, aligned_
 from handvla.perception.mediapipe_hands import crop_square, open_landmarker, run_landmarker, shifted
 from handvla.perception.protocols import HandObservation
 
-ENOUGH_HANDS = 2
+MAX_HANDS = 4
+SAME_HAND = 0.3
 TILE_SCALES = (0.75, 0.5)
 TILE_OVERLAP = 0.5
 MERGE_IOU = 0.3
@@ -143,8 +153,28 @@ def _verify(landmarker, image: np.ndarray, candidate: HandObservation) -> HandOb
 
 
 def _overlaps(points: np.ndarray, hands: list[HandObservation]) -> bool:
-    """Whether the keypoints ``points`` ``(21, 2)`` are one of ``hands`` (box IoU >= `MERGE_IOU`)."""
-    return any(box_iou(points, h.keypoints_2d) >= MERGE_IOU for h in hands)
+    """Whether the keypoints ``points`` ``(21, 2)`` are one of ``hands``: box IoU >= `MERGE_IOU`, or the
+    wrist or the palm centre within `SAME_HAND` times that hand's size of its own (step 3)."""
+    return any(box_iou(points, h.keypoints_2d) >= MERGE_IOU or _apart(points, h) < SAME_HAND for h in hands)
+
+
+def _distinct(hands: list[HandObservation], known: Sequence[HandObservation] = ()) -> list[HandObservation]:
+    """``hands``, most confident first, less those that are (`_overlaps`) one of ``known`` or of a more
+    confident one kept."""
+    kept: list[HandObservation] = []
+    for hand in sorted(hands, key=lambda h: -h.score):
+        if not _overlaps(hand.keypoints_2d, list(known) + kept):
+            kept.append(hand)
+    return kept
+
+
+def _apart(points: np.ndarray, hand: HandObservation) -> float:
+    """The smaller of the wrist and the palm-centre distances between the keypoints ``points`` ``(21, 2)``
+    and ``hand``'s, over ``hand``'s size."""
+    palm = list(PALM_JOINTS)
+    wrist = np.linalg.norm(points[0] - hand.keypoints_2d[0])
+    centre = np.linalg.norm(points[palm].mean(axis=0) - hand.keypoints_2d[palm].mean(axis=0))
+    return float(min(wrist, centre)) / max(_hand_side(hand), 1e-9)
 
 
 def _part_of(points: np.ndarray, hands: list[HandObservation]) -> bool:
@@ -250,13 +280,7 @@ def is_partner(side: str, points: np.ndarray, hand: HandObservation, hands: list
     with ``hand``, given all the ``hands`` kept (module docstring, step 6)."""
     if side == hand.side or _part_of(points, hands):
         return False
-    reach = PARTNER_APART * _hand_side(hand)
-    palm = points[list(PALM_JOINTS)].mean(axis=0)
-    return all(
-        np.linalg.norm(points[0] - h.keypoints_2d[0]) >= reach
-        and np.linalg.norm(palm - h.keypoints_2d[list(PALM_JOINTS)].mean(axis=0)) >= reach
-        for h in hands
-    )
+    return all(_apart(points, h) >= PARTNER_APART for h in hands)
 
 
 def _partner(net: LandmarkNet, image: np.ndarray, hands: list[HandObservation]) -> HandObservation | None:
@@ -287,12 +311,10 @@ def search_hands(
         raise ValueError(f"image must be (H, W, 3) RGB, got shape {image.shape}")
     size = image.shape[:2]
     with (
-        open_landmarker(model_path, confidence, num_hands=ENOUGH_HANDS) as landmarker,
-        open_landmarker(model_path, min(confidence, CANDIDATE_CONFIDENCE), num_hands=ENOUGH_HANDS) as seeker,
+        open_landmarker(model_path, confidence, num_hands=MAX_HANDS) as landmarker,
+        open_landmarker(model_path, min(confidence, CANDIDATE_CONFIDENCE), num_hands=MAX_HANDS) as seeker,
     ):
-        hands = [hand for hand in _voted(landmarker, image) if _hand_side(hand) >= MIN_HAND_PX]
-        if len(hands) >= ENOUGH_HANDS:
-            return hands
+        hands = _distinct([hand for hand in _voted(landmarker, image) if _hand_side(hand) >= MIN_HAND_PX])
         candidates: list[HandObservation] = []
         if not hands:
             mirrored = run_landmarker(seeker, np.ascontiguousarray(image[:, ::-1]))
@@ -304,11 +326,8 @@ def search_hands(
             for x0, y0, side in tile_windows(size, scale):
                 tile = np.ascontiguousarray(image[y0 : y0 + side, x0 : x0 + side])
                 candidates += [shifted(h, x0, y0) for h in run_landmarker(seeker, tile)]
-        merged: list[HandObservation] = []
         candidates = [hand for hand in candidates if _hand_side(hand) >= MIN_HAND_PX]
-        for candidate in sorted(candidates, key=lambda h: -h.score):
-            if not _overlaps(candidate.keypoints_2d, hands + merged):
-                merged.append(candidate)
+        merged = _distinct(candidates, hands)
         net = LandmarkNet(model_path)
         for candidate in merged:
             verified = _verify(landmarker, image, candidate)
@@ -321,9 +340,8 @@ def search_hands(
             if _settled(net, image, net(image, aligned_crop(verified.keypoints_2d))) is not None:
                 hands.append(verified)
     hands = [hand for hand in hands if _hand_side(hand) >= MIN_HAND_PX]  # a verified re-read may shrink
-    if len(hands) < ENOUGH_HANDS:
-        hands += [hand for hand in _scan(net, image, hands) if _hand_side(hand) >= MIN_HAND_PX]
-    if 0 < len(hands) < ENOUGH_HANDS:
+    hands += [hand for hand in _scan(net, image, hands) if _hand_side(hand) >= MIN_HAND_PX]
+    if len(hands) == 1:
         partner = _partner(net, image, hands)
         if partner is not None and _hand_side(partner) >= MIN_HAND_PX:
             hands.append(partner)

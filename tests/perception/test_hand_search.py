@@ -3,12 +3,16 @@ piece-of-a-hand rule, the partner rule and crops, and no invented hands on image
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from hand_model import needs_model
 
 from handvla.perception.hand_search import (
+    MERGE_IOU,
     PARTNER_CROP,
     PARTNER_TURNS,
+    _distinct,
     _part_of,
     _unrotated,
     is_partner,
@@ -16,6 +20,7 @@ from handvla.perception.hand_search import (
     search_hands,
     tile_windows,
 )
+from handvla.perception.handedness import box_iou
 from handvla.perception.landmark_net import aligned_crop
 from handvla.perception.protocols import HandObservation
 
@@ -90,6 +95,19 @@ def test_a_partner_is_the_other_side_with_its_own_wrist():
     assert not is_partner("right", relabelled.keypoints_2d, kept, [kept])
     assert not is_partner("right", renamed.keypoints_2d, kept, [kept])
     assert not is_partner("right", finger.keypoints_2d, kept, [kept])
+
+
+def test_a_hand_read_again_off_its_first_reading_is_merged_into_it():
+    first = replace(_open_hand((100.0, 300.0), "right", length=50.0), score=0.99)  # a fist, say
+    spread = first.keypoints_2d.copy()  # the same palm, with long fingers and under the other label
+    fingers = [k for k in range(21) if k not in (0, 5, 9, 13, 17)]
+    spread[fingers] = first.keypoints_2d[0] + 3.0 * (spread[fingers] - first.keypoints_2d[0])
+    again = replace(_hand(spread, "left"), score=0.9)
+    beside = replace(_open_hand((160.0, 300.0), "left", length=50.0), score=0.8)  # another hand, touching
+    assert box_iou(again.keypoints_2d, first.keypoints_2d) < MERGE_IOU  # the IoU alone keeps both
+    assert box_iou(beside.keypoints_2d, first.keypoints_2d) < MERGE_IOU
+    assert _distinct([beside, again, first]) == [first, beside]
+    assert _distinct([beside, again], known=[first]) == [beside]
 
 
 def test_partner_crops_turn_the_kept_hands_crop_about_its_centre():

@@ -116,6 +116,32 @@ def test_partner_search_finds_the_other_hand_of_a_clasp(shared_file):  # noqa: F
     assert partner is not None and partner.side == "right" and _on(partner, true["right"])
 
 
+@needs_model
+def test_every_hand_of_a_mosaic_of_four_images(shared_file):  # noqa: F811
+    """The four OneHand10K dev images letterboxed into the cells of a 2x2 mosaic: more than two hands
+    found (the search once stopped at two), each on its own annotated hand. The fourth, a hand over a
+    mouth in 9.jpg, is too small there for the network to settle on."""
+    root = shared_file("hand_images/onehand10k/test_onehand10k.json").parent
+    data = json.loads((root / "test_onehand10k.json").read_text())
+    boxes = {ann["image_id"]: ann["bbox"] for ann in data["annotations"]}
+    cell = 300
+    mosaic = np.zeros((2 * cell, 2 * cell, 3), dtype=np.uint8)
+    true = []
+    for k, info in enumerate(sorted(data["images"], key=lambda i: i["file_name"])):
+        image = cv2.cvtColor(cv2.imread(str(root / info["file_name"])), cv2.COLOR_BGR2RGB)
+        scale = cell / max(image.shape[:2])
+        h, w = round(image.shape[0] * scale), round(image.shape[1] * scale)
+        x0, y0 = (k % 2) * cell + (cell - w) // 2, (k // 2) * cell + (cell - h) // 2
+        mosaic[y0 : y0 + h, x0 : x0 + w] = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        bx, by, bw, bh = boxes[info["id"]]
+        corners = np.array([[bx, by], [bx + bw, by + bh]]) * scale + [x0, y0]
+        true.append(corners)
+    found = search_hands(mosaic)
+    assert len(found) >= 3
+    on = np.array([[_on(hand, corners) for corners in true] for hand in found])
+    assert (on.sum(axis=1) == 1).all() and (on.sum(axis=0) <= 1).all(), on
+
+
 def _interhand(read_shared, name: str) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """An InterHand2.6M dev image (RGB) and its annotated hands' 2D joints ``(21, 2)`` px by side."""
     root = read_shared("hand_images/interhand2.6m/test_interhand2.6m_data.json").parent
@@ -132,7 +158,8 @@ def _interhand(read_shared, name: str) -> tuple[np.ndarray, dict[str, np.ndarray
 
 
 def _on(hand, true: np.ndarray) -> bool:
-    """Whether ``hand``'s wrist and MCPs lie inside the box of ``true`` ``(21, 2)`` grown by 25 %."""
+    """Whether ``hand``'s wrist and MCPs lie inside the box of the points ``true`` ``(N, 2)`` grown by
+    25 %."""
     centre, half = (true.min(0) + true.max(0)) / 2, np.ptp(true, axis=0) / 2 * 1.25
     return bool((np.abs(hand.keypoints_2d[[0, 5, 9, 13, 17]] - centre) <= half).all())
 
