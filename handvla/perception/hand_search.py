@@ -47,12 +47,12 @@ it is given a crop that holds the hand. `search_hands` therefore runs, on one RG
 6. **Partner**, when exactly one hand is kept: hands clasped, interlocked or
    folded into each other hide the second hand from the palm detector, and the upright crops of steps 2
    and 5 frame both at once, which the network reads as the hand already found. The other hand of such a
-   pair points another way, so the network reads `partner_crops` of each kept hand (its aligned crop,
+   pair points another way, so the network reads `partner_crops` of the kept hand (its aligned crop,
    `PARTNER_CROP` times larger, turned by each of `PARTNER_TURNS`), follows every present reading to a
    settled hand as in step 5, and keeps the most self-consistent one that is a partner (`is_partner`)
    and whose mirrored crop agrees on its side (as in step 5). A partner is of the other side, not a
-   piece of a kept hand, and has both its wrist and the centre of its palm (wrist and four MCPs) at
-   least `PARTNER_APART` times the kept hand's size from those of every kept hand: a re-read of the kept
+   piece of the kept hand, and has both its wrist and the centre of its palm (wrist and four MCPs) at
+   least `PARTNER_APART` times the kept hand's size from the kept hand's: a re-read of the kept
    hand under the other label keeps one of the two where it was (its wrist when the fingers are
    renamed, its palm when the wrist slides up the forearm), while two hands have two palms and the
    wrists of a clasp sit on either side of it. A partner may overlap the kept hand: that is what the
@@ -69,7 +69,7 @@ scale along each side, about 3x3 + 2x2 on a 4:3 image) + 2 per merged candidate 
 2 network passes per re-detected one), then the scan: one
 landmark-network pass per scan window, `REFINE_STEPS` + 2 per window that holds a hand, one per mirror
 check (a network pass costs a fraction of a landmarker call: no palm detection), and for the partner
-search, per kept hand, one pass per turn and `REFINE_STEPS` + 2 per turn that holds a hand.
+search one pass per turn and `REFINE_STEPS` + 2 per turn that holds a hand.
 """
 
 from __future__ import annotations
@@ -275,25 +275,24 @@ def partner_crops(hand: HandObservation) -> list[Crop]:
     ]
 
 
-def is_partner(side: str, points: np.ndarray, hand: HandObservation, hands: list[HandObservation]) -> bool:
+def is_partner(side: str, points: np.ndarray, hand: HandObservation) -> bool:
     """Whether a reading of ``side`` at keypoints ``points`` ``(21, 2)`` px may be the other hand of a pair
-    with ``hand``, given all the ``hands`` kept (module docstring, step 6)."""
-    if side == hand.side or _part_of(points, hands):
+    with ``hand`` (module docstring, step 6)."""
+    if side == hand.side or _part_of(points, [hand]):
         return False
-    return all(_apart(points, h) >= PARTNER_APART for h in hands)
+    return _apart(points, hand) >= PARTNER_APART
 
 
-def _partner(net: LandmarkNet, image: np.ndarray, hands: list[HandObservation]) -> HandObservation | None:
-    """The partner of one of ``hands`` (module docstring, step 6), or None."""
-    settled: list[tuple[NetHand, float, HandObservation]] = []
-    for hand in hands:
-        for crop in partner_crops(hand):
-            reading = net(image, crop)
-            if reading.presence >= SCAN_PRESENCE and (result := _settled(net, image, reading)) is not None:
-                settled.append((*result, hand))
-    for reading, _, hand in sorted(settled, key=lambda triple: triple[1]):
+def _partner(net: LandmarkNet, image: np.ndarray, hand: HandObservation) -> HandObservation | None:
+    """The partner of ``hand`` (module docstring, step 6), or None."""
+    settled: list[tuple[NetHand, float]] = []
+    for crop in partner_crops(hand):
+        reading = net(image, crop)
+        if reading.presence >= SCAN_PRESENCE and (result := _settled(net, image, reading)) is not None:
+            settled.append(result)
+    for reading, _ in sorted(settled, key=lambda pair: pair[1]):
         side = "right" if reading.right >= 0.5 else "left"
-        if not is_partner(side, reading.keypoints_2d, hand, hands):
+        if not is_partner(side, reading.keypoints_2d, hand):
             continue
         found = _net_hand(net, image, reading)
         if found is not None and found.side == side:
@@ -342,7 +341,7 @@ def search_hands(
     hands = [hand for hand in hands if _hand_side(hand) >= MIN_HAND_PX]  # a verified re-read may shrink
     hands += [hand for hand in _scan(net, image, hands) if _hand_side(hand) >= MIN_HAND_PX]
     if len(hands) == 1:
-        partner = _partner(net, image, hands)
+        partner = _partner(net, image, hands[0])
         if partner is not None and _hand_side(partner) >= MIN_HAND_PX:
             hands.append(partner)
     return hands

@@ -90,11 +90,11 @@ def test_a_partner_is_the_other_side_with_its_own_wrist():
     renamed = _open_hand((100.0, 300.0), "right")  # the kept hand read again, fingers moved, wrist kept
     renamed.keypoints_2d[1:] += [80.0, 0.0]
     finger = _open_hand((75.0, 250.0), "right", length=30.0)  # small, inside the kept hand
-    assert is_partner("right", clasped.keypoints_2d, kept, [kept])
-    assert not is_partner("left", clasped.keypoints_2d, kept, [kept])
-    assert not is_partner("right", relabelled.keypoints_2d, kept, [kept])
-    assert not is_partner("right", renamed.keypoints_2d, kept, [kept])
-    assert not is_partner("right", finger.keypoints_2d, kept, [kept])
+    assert is_partner("right", clasped.keypoints_2d, kept)
+    assert not is_partner("left", clasped.keypoints_2d, kept)
+    assert not is_partner("right", relabelled.keypoints_2d, kept)
+    assert not is_partner("right", renamed.keypoints_2d, kept)
+    assert not is_partner("right", finger.keypoints_2d, kept)
 
 
 def test_a_hand_read_again_off_its_first_reading_is_merged_into_it():

@@ -111,7 +111,7 @@ def test_partner_search_finds_the_other_hand_of_a_clasp(shared_file):  # noqa: F
     assert sorted(hand.side for hand in found) == ["left", "right"]
     for hand in found:
         assert _on(hand, true[hand.side]), hand.side
-    left = [hand for hand in found if hand.side == "left"]
+    left = next(hand for hand in found if hand.side == "left")
     partner = _partner(LandmarkNet(), image, left)
     assert partner is not None and partner.side == "right" and _on(partner, true["right"])
 
