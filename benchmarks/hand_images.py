@@ -47,13 +47,13 @@ from scipy.optimize import linear_sum_assignment
 from handvla.episodes import read_episode
 from handvla.episodes.npy_io import decode_episode_bytes
 from handvla.geometry import geodesic_angle, intrinsics_from_fov, intrinsics_matrix, project
+from handvla.hands.joints import OPENPOSE_PALM
 from handvla.inference.state_file import load_image
 from handvla.perception.hand3d import default_skeleton
 from handvla.perception.single_image import DEFAULT_FOV_X_DEG, ImageHand, estimate_hands
 from handvla.video.reader import VideoReader
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-CHECK_JOINTS = (0, 5, 9, 13, 17)  # wrist and the four finger MCPs (OpenPose order)
 BOX_GROWTH = 1.25
 SOURCES = ("interhand2.6m", "freihand", "onehand10k", "vitra_example")  # the dev set, pooled in "all"
 EXTRA_SOURCES = ("mosaics", "vitra_clip")  # reported after the pooled line, on their own
@@ -255,7 +255,7 @@ def _grown(box: np.ndarray) -> np.ndarray:
 def passes(found: ImageHand, true: TrueHand) -> bool:
     """Whether ``found``'s wrist and MCPs lie inside ``true``'s box grown by `BOX_GROWTH`."""
     box = _grown(true.box)
-    pts = found.keypoints_2d[list(CHECK_JOINTS)]
+    pts = found.keypoints_2d[list(OPENPOSE_PALM)]
     return bool(np.all((pts >= box[:2]) & (pts <= box[2:])))
 
 

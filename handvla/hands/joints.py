@@ -45,6 +45,8 @@ OPENPOSE_JOINT_NAMES: tuple[str, ...] = (
 )
 #: The OpenPose indices of the fingertips: thumb, index, middle, ring, pinky.
 OPENPOSE_FINGERTIPS: tuple[int, ...] = (4, 8, 12, 16, 20)
+#: The OpenPose indices of the palm: the wrist and the four finger MCPs (index, middle, ring, pinky).
+OPENPOSE_PALM: tuple[int, ...] = (0, 5, 9, 13, 17)
 #: Parent of each OpenPose joint (-1 for the wrist).
 OPENPOSE_PARENTS: tuple[int, ...] = (-1, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 0, 13, 14, 15, 0, 17, 18, 19)
 

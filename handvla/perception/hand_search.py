@@ -81,7 +81,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handvla.perception.handedness import box_iou, mirror_vote, unmirror
+from handvla.perception.handedness import box_iou, mirror_vote, palm_centre, unmirror
 from handvla.perception.landmark_net import Crop, LandmarkNet, NetHand, aligned_crop
 from handvla.perception.mediapipe_hands import crop_square, open_landmarker, run_landmarker, shifted
 from handvla.perception.protocols import HandObservation
@@ -102,7 +102,6 @@ MIN_HAND_PX = 24.0
 PARTNER_TURNS = (90.0, 180.0, 270.0)
 PARTNER_CROP = 1.5
 PARTNER_APART = 0.75
-PALM_JOINTS = (0, 5, 9, 13, 17)  # wrist and the four finger MCPs (OpenPose order)
 
 
 def _unrotated(obs: HandObservation, quarter_turns: int, size: tuple[int, int]) -> HandObservation:
@@ -171,9 +170,8 @@ def _distinct(hands: list[HandObservation], known: Sequence[HandObservation] = (
 def _apart(points: np.ndarray, hand: HandObservation) -> float:
     """The smaller of the wrist and the palm-centre distances between the keypoints ``points`` ``(21, 2)``
     and ``hand``'s, over ``hand``'s size."""
-    palm = list(PALM_JOINTS)
     wrist = np.linalg.norm(points[0] - hand.keypoints_2d[0])
-    centre = np.linalg.norm(points[palm].mean(axis=0) - hand.keypoints_2d[palm].mean(axis=0))
+    centre = np.linalg.norm(palm_centre(points) - palm_centre(hand.keypoints_2d))
     return float(min(wrist, centre)) / max(_hand_side(hand), 1e-9)
 
 

@@ -42,10 +42,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from handvla.perception.handedness import box_iou, log_odds_right
+from handvla.perception.handedness import box_iou, log_odds_right, palm_centre
 from handvla.perception.protocols import HandObservation
 
-PALM = (0, 5, 9, 13, 17)
 FOLLOW_CROP = 2.0
 FOLLOW_IOU = 0.3
 FOLLOW_FRAMES = 30
@@ -60,7 +59,7 @@ class _Track:
 
 
 def _centre(obs: HandObservation) -> np.ndarray:
-    return obs.keypoints_2d[list(PALM)].mean(axis=0)
+    return palm_centre(obs.keypoints_2d)
 
 
 def _diagonal(obs: HandObservation) -> float:

@@ -29,6 +29,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from handvla.hands.joints import OPENPOSE_PALM
 from handvla.perception.protocols import HandObservation
 
 MIN_BOX_IOU = 0.5
@@ -48,6 +49,11 @@ def unmirror(obs: HandObservation, width: int) -> HandObservation:
     keypoints[:, 0] = width - keypoints[:, 0]
     side = "left" if obs.side == "right" else "right"
     return replace(obs, side=side, keypoints_2d=keypoints, world=obs.world * np.array([-1.0, 1.0, 1.0]))
+
+
+def palm_centre(points: np.ndarray) -> np.ndarray:
+    """``(2,)`` mean of the wrist and the four finger MCPs of OpenPose keypoints ``points`` ``(21, 2)``."""
+    return np.asarray(points)[list(OPENPOSE_PALM)].mean(axis=0)
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> float:

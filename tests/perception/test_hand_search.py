@@ -8,6 +8,7 @@ from dataclasses import replace
 import numpy as np
 from hand_model import needs_model
 
+from handvla.hands.joints import OPENPOSE_PALM
 from handvla.perception.hand_search import (
     MERGE_IOU,
     PARTNER_CROP,
@@ -100,7 +101,7 @@ def test_a_partner_is_the_other_side_with_its_own_wrist():
 def test_a_hand_read_again_off_its_first_reading_is_merged_into_it():
     first = replace(_open_hand((100.0, 300.0), "right", length=50.0), score=0.99)  # a fist, say
     spread = first.keypoints_2d.copy()  # the same palm, with long fingers and under the other label
-    fingers = [k for k in range(21) if k not in (0, 5, 9, 13, 17)]
+    fingers = [k for k in range(21) if k not in OPENPOSE_PALM]
     spread[fingers] = first.keypoints_2d[0] + 3.0 * (spread[fingers] - first.keypoints_2d[0])
     again = replace(_hand(spread, "left"), score=0.9)
     beside = replace(_open_hand((160.0, 300.0), "left", length=50.0), score=0.8)  # another hand, touching

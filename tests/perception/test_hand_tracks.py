@@ -1,6 +1,7 @@
 import numpy as np
 
-from handvla.perception.hand_tracks import PALM, follow_tracks, link_tracks, stable_sides
+from handvla.perception.hand_tracks import follow_tracks, link_tracks, stable_sides
+from handvla.perception.handedness import palm_centre
 from handvla.perception.protocols import HandObservation
 
 
@@ -61,7 +62,7 @@ def _crop_finder(truth: dict[int, HandObservation], calls: list[int] | None = No
         hand = truth.get(t)
         if hand is None:
             return []
-        x, y = hand.keypoints_2d[list(PALM)].mean(0)
+        x, y = palm_centre(hand.keypoints_2d)
         inside = window[0] <= x <= window[2] and window[1] <= y <= window[3]
         return [hand] if inside else []
 

@@ -11,7 +11,8 @@ import numpy as np
 from hand_model import needs_model
 from test_single_image import shared_file  # noqa: F401 - the fixture
 
-from handvla.perception.hand_search import MIN_HAND_PX, scan_crops, scan_hands, search_hands
+from handvla.hands.joints import OPENPOSE_PALM
+from handvla.perception.hand_search import MIN_HAND_PX, _partner, scan_crops, scan_hands, search_hands
 from handvla.perception.landmark_net import CROP_SCALE, INPUT_SIZE, Crop, LandmarkNet, aligned_crop
 from handvla.video.reader import VideoReader
 
@@ -104,8 +105,6 @@ def test_partner_search_finds_the_other_hand_of_a_clasp(shared_file):  # noqa: F
     """InterHand2.6M's clasped hands (image69148.jpg): every earlier step finds only the left hand, and
     its boxes overlap the right hand's by an IoU near 0.6; the partner search adds the right hand, on the
     annotated one, and nothing else."""
-    from handvla.perception.hand_search import _partner
-
     image, true = _interhand(shared_file, "image69148.jpg")
     found = search_hands(image)
     assert sorted(hand.side for hand in found) == ["left", "right"]
@@ -161,7 +160,7 @@ def _on(hand, true: np.ndarray) -> bool:
     """Whether ``hand``'s wrist and MCPs lie inside the box of the points ``true`` ``(N, 2)`` grown by
     25 %."""
     centre, half = (true.min(0) + true.max(0)) / 2, np.ptp(true, axis=0) / 2 * 1.25
-    return bool((np.abs(hand.keypoints_2d[[0, 5, 9, 13, 17]] - centre) <= half).all())
+    return bool((np.abs(hand.keypoints_2d[list(OPENPOSE_PALM)] - centre) <= half).all())
 
 
 @needs_model
