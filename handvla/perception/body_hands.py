@@ -8,12 +8,18 @@ labelled left/right by the body, which does not depend on the hand network's han
   pose wrist (visibility at least ``body_visibility``) takes that arm's side. Hands and pose wrists are
   paired one to one, nearest first, so two hands near one person's two wrists take one side each. The
   distance is relative to that forearm so that it holds at any image scale.
-* **proposals** (`forearm_crops`): each visible arm whose wrist no hand holds gives a crop for the hand
-  landmark network beyond the wrist: centred ``forearm_reach`` forearm lengths from the wrist,
-  ``forearm_crop`` forearm lengths square, turned so that the hand's direction (wrist to the pose's
-  index and pinky knuckles, else the forearm's) is up, as the network's aligned crops are. An adult
-  hand is about 0.7 times as long as the forearm (wrist to middle fingertip against elbow to wrist),
-  and the network reads a hand best in a crop twice its length, which the defaults follow.
+* **proposals** (`forearm_crops`): each arm of a person, whatever its visibility, whose wrist no hand
+  holds gives crops for the hand landmark network beyond the wrist. The pose places a wrist it marks as
+  hidden (holding something, turned away, behind the other arm) about where it is, and a crop is only a
+  proposal that the landmark network must confirm, so visibility gates the side rule only. The crops are
+  a small grid about the hand's expected place: centred ``forearm_reach`` forearm lengths from the wrist,
+  ``forearm_crop`` forearm lengths square, turned by ``forearm_turns`` from the hand's direction (wrist to
+  the pose's index and pinky knuckles, else the forearm's) so that the hand is about upright, as the
+  network's aligned crops are. An adult hand is about 0.7 times as long as the forearm (wrist to middle
+  fingertip against elbow to wrist), less where the hand is foreshortened, and the network reads a hand
+  best in a crop about twice its length: the sides span hands of 0.45 to 0.7 forearm lengths, the reaches
+  the hand's centre a little nearer and farther than half its length, and the turns a wrist bent either
+  way or knuckles the pose misplaces.
 
 Where no body is seen (egocentric views, mostly: the pose detector looks for a face and an upper body,
 which the camera wearer's own hands lack) nothing changes: the hand network's side, voted with the
@@ -25,6 +31,7 @@ the body, so a mirrored (selfie) image has every cue mirrored at once and sides 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import replace
 
 import numpy as np
@@ -97,8 +104,9 @@ def body_sides(
 def forearm_crops(
     bodies: list[Body], hands: list[HandObservation], config: HandSearchConfig = DEFAULT_SEARCH
 ) -> list[Crop]:
-    """The crops beyond each visible wrist that no hand of ``hands`` is paired with (module docstring)."""
-    arms = visible_arms(bodies, config)
+    """The crops beyond each wrist of ``bodies`` (any visibility) that no hand of ``hands`` is paired
+    with (module docstring): ``len(forearm_turns) * len(forearm_reach) * len(forearm_crop)`` per arm."""
+    arms = [(side, arm) for body in bodies for side, arm in body.arms.items() if arm.forearm > 0.0]
     held = set(_pairs(hands, arms, config).values())
     crops = []
     for j, (_, arm) in enumerate(arms):
@@ -107,8 +115,11 @@ def forearm_crops(
         direction = (arm.index + arm.pinky) / 2.0 - arm.wrist
         if np.linalg.norm(direction) < 1e-6:
             direction = arm.wrist - arm.elbow
-        direction = direction / np.linalg.norm(direction)
-        centre = arm.wrist + config.forearm_reach * arm.forearm * direction
-        angle = float(np.arctan2(direction[0], -direction[1]))
-        crops.append(Crop((float(centre[0]), float(centre[1])), config.forearm_crop * arm.forearm, angle))
+        hand_angle = float(np.arctan2(direction[0], -direction[1]))
+        for turn, reach, side in itertools.product(
+            config.forearm_turns, config.forearm_reach, config.forearm_crop
+        ):
+            angle = hand_angle + float(np.radians(turn))
+            centre = arm.wrist + reach * arm.forearm * np.array([np.sin(angle), -np.cos(angle)])
+            crops.append(Crop((float(centre[0]), float(centre[1])), side * arm.forearm, angle))
     return crops

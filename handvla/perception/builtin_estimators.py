@@ -173,7 +173,7 @@ class HandtrackBirths:
     box, one per turn), and so do the forearms of the people (with ``config.body``, off in
     `PROPOSAL_SEARCH`, the video path's config, unless ``?body=on``, and with ``config.movenet``, off
     unless ``?movenet=on``: `handvla.perception.hand_search.find_bodies`, then
-    `handvla.perception.body_hands.forearm_crops`, beyond each visible wrist no hand holds); the crops
+    `handvla.perception.body_hands.forearm_crops`, beyond each wrist no hand holds); the crops
     are read by the landmark network and accepted by the single-image search's rules for its crops
     (settled, not a known hand nor a piece of one, the mirrored crop agreeing on the side, at least
     ``min_hand_px``), all thresholds those of ``config``. The models are opened on the first call

@@ -67,10 +67,10 @@ images.
    blobs of a few pixels, and a hand that small gives no usable keypoints anyway.
 8. **Body** (``body``, on by default; `handvla.perception.body_hands`): the people of the image
    (`handvla.perception.body_pose`, one pose pass; with ``movenet`` also those of
-   `handvla.perception.movenet`, one pass for up to six people) propose, before step 6, a crop beyond
-   each visible wrist that no hand holds, read as the scan's windows are (step 5's rules); and at the end
-   each hand whose wrist lies at a visible pose wrist takes that arm's side, whatever the hand network
-   said. With no body in view (egocentric images) the sides stay those of the mirror vote. Mirrored
+   `handvla.perception.movenet`, one pass for up to six people) propose, before step 6, a small grid of
+   crops beyond each wrist that no hand holds, read as the scan's windows are (step 5's rules); and at
+   the end each hand whose wrist lies at a visible pose wrist takes that arm's side, whatever the hand
+   network said. With no body in view (egocentric images) the sides stay those of the mirror vote. Mirrored
    passes are mapped back to the image before this step, so the body's sides and the hands' are those
    of one view.
 9. **Second detector** (``handtrack``, off by default; the ``mediapipe+handtrack`` spec): the boxes of
@@ -88,7 +88,8 @@ scale along each side, about 3x3 + 2x2 on a 4:3 image) + 2 per merged candidate 
 landmark-network pass per scan window, ``refine_steps`` + 2 per window that holds a hand, one per mirror
 check (a network pass costs a fraction of a landmarker call: no palm detection), and for the partner
 search one pass per turn and ``refine_steps`` + 2 per turn that holds a hand. The body adds one pose
-detector pass and one pose landmark pass per person, and each forearm crop costs what a scan window does.
+detector pass and one pose landmark pass per person, and each forearm crop (12 per free wrist by
+default) costs what a scan window does.
 With ``fast``: the 2 calls of the full frame and its mirror image (and the body's passes when it is on).
 """
 

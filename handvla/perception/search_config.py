@@ -54,8 +54,10 @@ class HandSearchConfig:
         body_score: pose detection and presence probability a person needs (MediaPipe's default).
         body_visibility: visibility a pose wrist and elbow need to count (MediaPipe's drawing default).
         body_wrist: a hand's wrist within this many forearm lengths of a pose wrist is that arm's hand.
-        forearm_reach: centre of a forearm crop beyond the wrist, in forearm lengths (half a hand).
-        forearm_crop: side of a forearm crop, in forearm lengths (twice a hand's length).
+        forearm_reach: centres of the forearm crops beyond the wrist, in forearm lengths (about half a
+            hand).
+        forearm_crop: sides of the forearm crops, in forearm lengths (about twice a hand's length).
+        forearm_turns: turns in degrees of the forearm crops from the hand's direction.
         movenet: also read the people with MoveNet MultiPose (`handvla.perception.movenet`: up to six
             people, where the BlazePose detector finds one or two); a person both networks find counts
             once (BlazePose's). Off by default (``?movenet=on``; ``?body=off&movenet=on`` for MoveNet
@@ -96,8 +98,9 @@ class HandSearchConfig:
     body_score: float = 0.5
     body_visibility: float = 0.5
     body_wrist: float = 0.5
-    forearm_reach: float = 0.35
-    forearm_crop: float = 1.4
+    forearm_reach: tuple[float, ...] = (0.2, 0.5)
+    forearm_crop: tuple[float, ...] = (0.9, 1.4)
+    forearm_turns: tuple[float, ...] = (-45.0, 0.0, 45.0)
     movenet: bool = False
     movenet_score: float = 0.25
     movenet_keypoint: float = 0.2

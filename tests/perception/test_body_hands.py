@@ -97,17 +97,41 @@ def test_two_hands_at_two_wrists_take_one_side_each():
 def test_forearm_crops_lie_beyond_the_free_wrists():
     person = _person()
     held = [_hand((200.0, 300.0), "right")]
-    (crop,) = forearm_crops([person], held)  # only the left arm's: the right wrist holds a hand
+    crops = forearm_crops([person], held)  # only the left arm's: the right wrist holds a hand
+    config = DEFAULT_SEARCH
+    per_arm = len(config.forearm_turns) * len(config.forearm_reach) * len(config.forearm_crop)
+    assert len(crops) == per_arm
     arm = person.arms["left"]
     forearm = arm.forearm
-    assert crop.side == pytest.approx(DEFAULT_SEARCH.forearm_crop * forearm)
-    direction = np.array([np.sin(crop.angle), -np.cos(crop.angle)])  # the crop's up, in the image
-    towards = (arm.wrist - arm.elbow) / forearm
-    assert direction @ towards > 0.95  # the hand's direction, about the forearm's here
-    assert np.linalg.norm(np.array(crop.center) - arm.wrist) == pytest.approx(
-        DEFAULT_SEARCH.forearm_reach * forearm
+    towards = (arm.wrist - arm.elbow) / forearm  # the hand's direction here: the pose's knuckles ahead
+    expected = {
+        (round(turn), round(reach * forearm, 6), round(side * forearm, 6))
+        for turn in config.forearm_turns
+        for reach in config.forearm_reach
+        for side in config.forearm_crop
+    }
+    got = set()
+    for crop in crops:
+        up = np.array([np.sin(crop.angle), -np.cos(crop.angle)])  # the crop's up, in the image
+        turn = np.degrees(np.arctan2(towards[0] * up[1] - towards[1] * up[0], towards @ up))
+        offset = np.array(crop.center) - arm.wrist
+        assert offset @ up == pytest.approx(np.linalg.norm(offset))  # the centre lies along the crop's up
+        got.add((round(turn), round(float(np.linalg.norm(offset)), 6), round(crop.side, 6)))
+    assert got == expected
+    assert len(forearm_crops([person], [])) == 2 * per_arm
+
+
+def test_hidden_wrists_propose_crops_but_do_not_decide_sides():
+    """An arm the pose marks hidden still proposes its crops (the landmark network must confirm them);
+    only a visible arm decides a hand's side."""
+    hidden = Body(
+        {side: dataclasses.replace(arm, visibility=0.1) for side, arm in _person().arms.items()}, 0.9
     )
-    assert len(forearm_crops([person], [])) == 2
+    assert len(forearm_crops([hidden], [])) == len(forearm_crops([_person()], []))
+    held = forearm_crops([hidden], [_hand((200.0, 300.0), "left")])
+    assert len(held) == len(forearm_crops([hidden], [])) // 2  # a hand at a hidden wrist holds it
+    wrong = _hand((205.0, 290.0), "left")
+    assert body_sides([wrong], [hidden]) == [wrong]
 
 
 def test_the_search_gives_the_hand_at_a_pose_wrist_the_bodys_side(monkeypatch):
