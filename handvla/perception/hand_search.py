@@ -64,7 +64,10 @@ images.
    other steps' overlap rule cannot let through.
 7. **Size**: a hand whose keypoint box is under ``min_hand_px`` on its longer side is dropped wherever it
    was found (before it can block another reading): the zoomed tiles make the detector fire on
-   blobs of a few pixels, and a hand that small gives no usable keypoints anyway.
+   blobs of a few pixels, and a hand that small gives no usable keypoints anyway. At the end a hand that
+   is a piece of another hand kept (step 4's rule, whichever of the two was found first) is dropped too:
+   on a hand that fills the image the full frame's palm detector can fire on its curled fingers alone,
+   and the scan then finds the whole hand.
 8. **Body** (``body``, on by default; `handvla.perception.body_hands`): the people of the image
    (`handvla.perception.body_pose`, one pose pass; with ``movenet`` also those of
    `handvla.perception.movenet`, one pass for up to six people) propose, before step 6, a small grid of
@@ -216,6 +219,15 @@ def _part_of(
         if inside >= 0.5 and (hi - lo).max() < config.part_size * (hhi - hlo).max():
             return True
     return False
+
+
+def without_pieces(hands: Sequence[HandObservation], config: HandSearchConfig) -> list[HandObservation]:
+    """``hands`` in their order less those that are a piece (`_part_of`) of a larger one kept (step 7)."""
+    kept: list[HandObservation] = []
+    for hand in sorted(hands, key=_hand_side, reverse=True):
+        if not _part_of(hand.keypoints_2d, kept, config):
+            kept.append(hand)
+    return [hand for hand in hands if any(hand is k for k in kept)]
 
 
 def scan_crops(size: tuple[int, int], config: HandSearchConfig = DEFAULT_SEARCH) -> list[Crop]:
@@ -391,7 +403,7 @@ def search_hands(
     if config.partner and len(hands) == 1:
         partner = _partner(net, image, hands[0], config)
         hands += large_enough([partner] if partner is not None else [], config)
-    return body_sides(hands, bodies, config)
+    return body_sides(without_pieces(hands, config), bodies, config)
 
 
 def find_bodies(image: np.ndarray, config: HandSearchConfig, blazepose: BodyNet | None = None) -> list[Body]:

@@ -17,6 +17,7 @@ from handvla.perception.hand_search import (
     partner_crops,
     search_hands,
     tile_windows,
+    without_pieces,
 )
 from handvla.perception.handedness import box_iou
 from handvla.perception.landmark_net import aligned_crop
@@ -74,6 +75,18 @@ def test_a_small_hand_inside_a_kept_hand_is_a_piece_of_it():
     assert _part_of(fingertip.keypoints_2d, [big])
     assert not _part_of(twin.keypoints_2d, [big])
     assert not _part_of(apart.keypoints_2d, [big])
+
+
+def test_a_piece_found_before_its_hand_is_dropped_at_the_end():
+    """The full frame may read a hand's curled fingers as a small hand before the scan finds the whole
+    one: the piece goes whichever came first; hands alike in size and hands apart stay, in their order."""
+    big = _hand([[0.0, 0.0], [100.0, 120.0]])
+    fingertip = _hand([[80.0, 90.0], [95.0, 115.0]])
+    twin = _hand([[10.0, 20.0], [110.0, 130.0]], side="left")
+    apart = _hand([[200.0, 200.0], [215.0, 225.0]])
+    assert without_pieces([fingertip, apart, big, twin], DEFAULT_SEARCH) == [apart, big, twin]
+    assert without_pieces([big, fingertip], DEFAULT_SEARCH) == [big]
+    assert without_pieces([], DEFAULT_SEARCH) == []
 
 
 def _open_hand(wrist: tuple[float, float], side: str, length: float = 100.0) -> HandObservation:
