@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/hand_images.py [--data ../shared/data] [--confidence 0.3] [--per-hand]
         [--hands 'mediapipe?FLAG&...'] [--split both|tuning|test] [--wild benchmarks/wild_hands/images]
+        [--only NAME,...]
 
 Runs the path of ``handvla hands`` (`handvla.perception.image_hands.estimate_hands`) on
 
@@ -43,7 +44,8 @@ on it), each printed on its own; in the tuning split the line ``all`` pools the 
 set, `SOURCES`) and the mosaics and the clip's frames follow on lines of their own; in the test split
 it pools the test sources. ``--hands`` takes the search's spec as ``handvla hands --hands`` does
 (`handvla.perception.search_config`), e.g. ``mediapipe?body=on`` for the search with the body pose or
-``mediapipe?fast``.
+``mediapipe?fast``; ``--only`` keeps the images whose source or file name contains one of its
+comma-separated names (``--only wild-romp,ski.jpg``).
 """
 
 from __future__ import annotations
@@ -397,13 +399,21 @@ def main() -> None:
     parser.add_argument("--hands", default="mediapipe", help="the search's spec, as handvla hands --hands")
     parser.add_argument("--wild", type=Path, default=WILD_IMAGES, help="the test split's photos")
     parser.add_argument("--split", choices=("both", "tuning", "test"), default="both")
+    parser.add_argument(
+        "--only", help="keep the images whose source or file name contains one of these (comma-separated)"
+    )
     args = parser.parse_args()
     config = search_config_from_spec(args.hands)
     images = (load_sources(args.data) if args.split != "test" else []) + (
         wild(args.wild) if args.split != "tuning" else []
     )
+    if args.only:
+        names = [name for name in args.only.split(",") if name]
+        images = [i for i in images if any(n in i.source or n in i.path.name for n in names)]
     if not images:
-        raise SystemExit(f"no annotated images under {args.data}")
+        raise SystemExit(
+            f"no annotated images under {args.data}" + (f" matching --only {args.only}" if args.only else "")
+        )
     per_source: dict[str, tuple[list[HandResult], int, int, float]] = {}
     for image in images:
         rgb = read_pixels(image)
