@@ -61,6 +61,17 @@ def test_drop_native_noise_keeps_errors_and_other_lines():
         b"progress 50%\n"
         b"INFO without a colon is ours\n"
     )
+    # glog's colours (TERM set to a colour terminal): a warning in yellow, the reset opening the next line
+    coloured = (
+        b"\x1b[0;33mW20261224 17:33:52.781005 140643498453888 levenberg_marquardt_strategy.cc:123] Linear"
+        b" solver failure.\n\x1b[m\x1b[0;33mW20261224 17:33:52.781005 1406 lm.cc:123] again\n"
+        b"\x1b[mI20261224 17:33:52.793326 140643498453888 timer.cc:90] Elapsed time: 0.001 [minutes]\n"
+        b"\x1b[m\x1b[0;31mE20261224 17:33:52.793326 1406 ba.cc:51] a failure\n\x1b[m"
+    )
+    assert (
+        drop_native_noise(coloured)
+        == b"\x1b[m\x1b[0;31mE20261224 17:33:52.793326 1406 ba.cc:51] a failure\n\x1b[m"
+    )
 
 
 @pytest.mark.parametrize("verbose", [False, True])
