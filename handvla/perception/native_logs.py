@@ -28,8 +28,8 @@ from collections.abc import Iterator
 VERBOSE_ENV = "HANDVLA_VERBOSE"
 
 # LiteRT / TFLite ("INFO: ...", "WARNING: ..."), absl ("I0000 00:00:... file.cc:81] ...") and glog with
-# the year, as COLMAP logs ("I20261217 08:37:25.236935 ... bundle_adjustment.cc:46] ..."); glog colours its
-# warnings when TERM names a colour terminal (whatever fd 2 is), so a line may begin with ANSI colour codes
+# the year, as COLMAP logs ("I20261217 08:37:25.236935 ... bundle_adjustment.cc:46] ..."); glog may colour
+# them (COLMAP's ceres warnings came coloured with fd 2 a file), so a line may begin with ANSI colour codes
 # ("\x1b[0;33mW2026...", the previous line's reset "\x1b[m" before it)
 _NOISE = re.compile(
     rb"^(?:\x1b\[[0-9;]*m)*(?:(?:INFO|WARNING|VERBOSE\d*|DEBUG): |[IW](?:\d{4}|\d{8}) \d\d:\d\d:\d+\.\d+ )"

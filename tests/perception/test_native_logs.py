@@ -61,7 +61,7 @@ def test_drop_native_noise_keeps_errors_and_other_lines():
         b"progress 50%\n"
         b"INFO without a colon is ours\n"
     )
-    # glog's colours (TERM set to a colour terminal): a warning in yellow, the reset opening the next line
+    # glog's colours: a warning in yellow, the reset opening the next line (bytes seen from COLMAP)
     coloured = (
         b"\x1b[0;33mW20261224 17:33:52.781005 140643498453888 levenberg_marquardt_strategy.cc:123] Linear"
         b" solver failure.\n\x1b[m\x1b[0;33mW20261224 17:33:52.781005 1406 lm.cc:123] again\n"
