@@ -227,7 +227,8 @@ def without_pieces(hands: Sequence[HandObservation], config: HandSearchConfig) -
     for hand in sorted(hands, key=_hand_side, reverse=True):
         if not _part_of(hand.keypoints_2d, kept, config):
             kept.append(hand)
-    return [hand for hand in hands if any(hand is k for k in kept)]
+    kept_ids = {id(hand) for hand in kept}
+    return [hand for hand in hands if id(hand) in kept_ids]
 
 
 def scan_crops(size: tuple[int, int], config: HandSearchConfig = DEFAULT_SEARCH) -> list[Crop]:
