@@ -42,10 +42,11 @@ The sources are split by source into a **tuning** split (`TUNING`: the search's 
 on them) and a **test** split (`TEST`: held out; a new source goes here first and no threshold is set
 on it), each printed on its own; in the tuning split the line ``all`` pools the single images (the dev
 set, `SOURCES`) and the mosaics and the clip's frames follow on lines of their own; in the test split
-it pools the test sources. ``--hands`` takes the search's spec as ``handvla hands --hands`` does
-(`handvla.perception.search_config`), e.g. ``mediapipe?body=on`` for the search with the body pose or
-``mediapipe?fast``; ``--only`` keeps the images whose source or file name contains one of its
-comma-separated names (``--only wild-romp,ski.jpg``).
+it pools the test sources. Under each ``all`` line, its hands found by size (the annotated box's longer
+side, `SIZE_BINS`): where the search loses hands. ``--hands`` takes the search's spec as ``handvla
+hands --hands`` does (`handvla.perception.search_config`), e.g. ``mediapipe?body=on`` for the search
+with the body pose or ``mediapipe?fast``; ``--only`` keeps the images whose source or file name
+contains one of its comma-separated names (``--only wild-romp,ski.jpg``).
 """
 
 from __future__ import annotations
@@ -81,6 +82,7 @@ WILD_IMAGES = WILD_ANNOTATIONS.parent / "images"  # what wild_hands/fetch_images
 WILD = json.loads(WILD_ANNOTATIONS.read_text()) if WILD_ANNOTATIONS.is_file() else []
 TEST = tuple(source["source"] for source in WILD)  # held out: the in-the-wild photos, box only
 GRID_CELL = 320  # px, the side of one image's square in a mosaic
+SIZE_BINS = (32.0, 64.0, 128.0)  # px, the hand sizes the pooled lines break the found hands down by
 CLIP = "03cc49c3-a7d1-445b-9a2a-545c4fae6843"
 
 
@@ -338,6 +340,7 @@ class HandResult:
     depth_pct: float | None = None
     rot_deg: float | None = None
     box_only: bool = False  # annotated by a box alone: no 2D keypoint error
+    size_px: float = 0.0  # the annotated box's longer side
 
 
 def evaluate(image: TrueImage, found: list[ImageHand]) -> tuple[list[HandResult], int]:
@@ -347,6 +350,7 @@ def evaluate(image: TrueImage, found: list[ImageHand]) -> tuple[list[HandResult]
     for j, true in enumerate(image.hands):
         res = HandResult(image.source, image.name, true.side, j in pairs)
         res.box_only = true.keypoints_2d is None
+        res.size_px = float(max(true.box[2] - true.box[0], true.box[3] - true.box[1]))
         if res.detected:
             f = found[pairs[j]]
             res.side_ok = None if true.side is None else f.side == true.side
@@ -387,6 +391,20 @@ def summary_line(name: str, hands: list[HandResult], n_images: int, false_hands:
         f"wrist rot {median_text([h.rot_deg for h in det], '.1f'):>5s} deg  "
         f"false {false_hands:2d} ({per_image:.2f}/img)  {seconds / max(n_images, 1):.2f} s/img"
     )
+
+
+def size_line(hands: list[HandResult], bins: tuple[float, ...] = SIZE_BINS) -> str:
+    """The hands found of those annotated, by the annotated box's longer side in the ranges that
+    ``bins`` (px, increasing) bound: ``by hand size: < 32 px 3/10, 32-64 px ...``."""
+    edges = (0.0, *bins, float("inf"))
+    parts = []
+    for lo, hi in itertools.pairwise(edges):
+        group = [h for h in hands if lo <= h.size_px < hi]
+        label = (
+            f"< {hi:g} px" if lo == 0.0 else f">= {lo:g} px" if hi == float("inf") else f"{lo:g}-{hi:g} px"
+        )
+        parts.append(f"{label} {sum(h.detected for h in group)}/{len(group)}")
+    return "  by hand size: " + ", ".join(parts)
 
 
 def main() -> None:
@@ -464,6 +482,8 @@ def print_split(
         pooled_images += n_images
         pooled_time += seconds
     print(summary_line("all", pooled, pooled_images, pooled_false, pooled_time))
+    if pooled:
+        print(size_line(pooled))
     for source in own_sources:
         if source in per_source:
             hands, false, n_images, seconds = per_source[source]
