@@ -10,8 +10,9 @@ repositories, none of them a dev clip of ``../shared/data``, in two splits by so
 without any hands) is where the video proposals' variants were tried; the **test** split (a phone
 over a keyboard, a selfie, a blurred top-down hand, a pool cleaner, a webcam, a chef, a kitchen and
 a robot hand without human hands; then a fingerspelling hand, a hand turning before black, a phone's
-holder waving and a hand flat on a cloth) was added after and no setting was chosen on it. Each entry names
-the repository, commit, licence and path of one video (not committed:
+holder waving and a hand flat on a cloth; then both hands turning a teddy bear in a lap, a webcam
+gesture, a rock-paper-scissors clip and bare arms dancing) was added after and no setting was chosen
+on it. Each entry names the repository, commit, licence and path of one video (not committed:
 ``benchmarks/wild_videos/fetch_videos.py`` materialises them under ``--videos``) and its annotated
 frames, sampled every few frames: per visible hand a tight box (wrist to fingertips) in the video's
 pixels and its side as the image shows it (``null`` when it cannot be told); a frame whose hands
