@@ -1,28 +1,19 @@
 """The summary helpers of ``benchmarks/hand_images.py``: the found hands broken down by hand size."""
 
-import importlib.util
+from __future__ import annotations
+
 import sys
 from pathlib import Path
 
 import numpy as np
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+sys.path.insert(0, str(BENCHMARKS))
 
-
-def _hand_images_module():
-    sys.path.insert(0, str(BENCHMARKS))
-    try:
-        spec = importlib.util.spec_from_file_location("hand_images", BENCHMARKS / "hand_images.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["hand_images"] = module  # its dataclasses look their module up
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(BENCHMARKS))
-    return module
+import hand_images as bench  # noqa: E402
 
 
 def test_hand_images_size_line_counts_found_hands_per_size_range():
-    bench = _hand_images_module()
     hands = [
         bench.HandResult("s", "a.jpg", None, detected, size_px=size)
         for detected, size in [(True, 10), (False, 31.9), (True, 32), (True, 100), (False, 128), (True, 500)]
@@ -33,7 +24,6 @@ def test_hand_images_size_line_counts_found_hands_per_size_range():
 
 
 def test_hand_images_results_carry_the_annotated_box_size():
-    bench = _hand_images_module()
     true = bench.TrueHand(None, None, np.array([10.0, 20.0, 40.0, 70.0]), "left")
     image = bench.TrueImage("s", Path("a.jpg"), None, [true])
     (result,), false = bench.evaluate(image, [])
